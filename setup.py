@@ -1,0 +1,70 @@
+"""ament_python package setup for ship_ident (also pip-installable: ``pip install -e .[ros]``)."""
+from glob import glob
+import os
+
+from setuptools import find_packages, setup
+
+package_name = 'ship_ident'
+
+
+def _version():
+    here = os.path.dirname(os.path.abspath(__file__))
+    with open(os.path.join(here, package_name, '__init__.py'), encoding='utf-8') as f:
+        for line in f:
+            if line.startswith('__version__'):
+                return line.split('=')[1].strip().strip("'\"")
+    raise RuntimeError('no __version__ in ship_ident/__init__.py')
+
+
+setup(
+    name=package_name,
+    version=_version(),
+    packages=find_packages(exclude=['test', 'test.*', 'benchmarks', 'benchmarks.*']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
+        ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/launch', glob('launch/*.py')),
+    ],
+    python_requires='>=3.10',
+    # Runtime libraries. numpy is left unpinned so that a ROS Jazzy install (numpy 1.26) keeps its own.
+    # torch is pinned to the CPU wheel in scripts/setup.sh, never here (a loose spec pulls a CUDA build).
+    install_requires=[
+        'setuptools',
+        'numpy>=1.24',
+        'scipy>=1.10',
+        'pyyaml',
+        'matplotlib>=3.6',
+        'torch>=2.1',
+        'safetensors>=0.4',
+        'rosbags>=0.10',
+        'mcap>=1.1',
+        'pymap3d>=3.0',
+    ],
+    extras_require={
+        # On a real ROS install rclpy and the messages come from apt; here from PyPI wheels.
+        'ros': [
+            'ros-jazzy-rclpy[fastrtps]',
+            'ros-jazzy-common-interfaces',
+            'ros-jazzy-std-srvs',
+            'ros-jazzy-rosgraph-msgs',
+            'ros-jazzy-ament-index-python',
+        ],
+        'test': ['pytest', 'hypothesis', 'colcon-common-extensions'],
+    },
+    zip_safe=True,
+    maintainer='ship_ident developers',
+    maintainer_email='ship-ident@example.com',
+    description='Online identification of 3-DOF ship dynamics (improved PER-DDPG) for ROS 2 Jazzy',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'simulator = ship_ident.ros.simulator_node:main',
+            'player = ship_ident.ros.player_node:main',
+            'identifier = ship_ident.ros.identifier_node:main',
+            'predictor = ship_ident.ros.predictor_node:main',
+            'ship-ident = ship_ident.cli:main',
+        ],
+    },
+)

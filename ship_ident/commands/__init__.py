@@ -1,0 +1,1 @@
+"""Sub-commands of ``ship-ident``; one module each, owning its arguments (see :mod:`ship_ident.cli`)."""

@@ -1,0 +1,111 @@
+"""One interface for every identification method (PER-DDPG, its ablations and the baselines).
+
+A method maps the state ``s = [u, v, r, delta]`` (SI units, :data:`ship_ident.data.STATE_NAMES`)
+to the predicted next ``[u, v, r]``. It owns its MaxAbs scaler (fitted on training data and stored
+with the model). Every method supports both ways of learning:
+
+* offline: ``fit(S, S_next, budget_s=...)`` on arrays of transitions;
+* online: ``observe(s, s_next)`` one transition at a time, ``update(n_steps)`` when asked.
+
+``predict(s)`` takes one state (4,) or a batch (N, 4) and returns (3,) or (N, 3), in SI units.
+Methods with memory (the LSTM) set ``context_length > 1`` and take (..., context_length, 4).
+
+Persistence to a model directory goes through ``get_state()`` → (JSON-able config, dict of numpy
+arrays) and ``from_state(config, tensors)``; see :mod:`ship_ident.model_io`.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Callable, ClassVar, Dict, Optional, Tuple
+
+import numpy as np
+
+from ship_ident.errors import ShipIdentError
+from ship_ident.learning.scaler import MaxAbsScaler
+
+
+class MethodError(ShipIdentError):
+    """Unknown method name, bad hyperparameter, or a method used before it can predict."""
+
+
+class Method(ABC):
+    """Base class; subclasses register themselves in :data:`METHODS` with :func:`register`."""
+
+    name: ClassVar[str] = ''
+    context_length: int = 1
+
+    def __init__(self, seed: int = 0, **hyperparameters):
+        self.seed = int(seed)
+        self.scaler = MaxAbsScaler()
+
+    # -- learning ---------------------------------------------------------------------------
+    @abstractmethod
+    def fit(self, S: np.ndarray, S_next: np.ndarray, budget_s: Optional[float] = None,
+            callback: Optional[Callable[[dict], None]] = None) -> dict:
+        """Train offline on transitions (M, 4) → (M, 4); returns a training log (JSON-able)."""
+
+    def observe(self, s: np.ndarray, s_next: np.ndarray) -> None:
+        """Take one transition from a stream."""
+        raise MethodError(f'method {self.name!r} does not learn online')
+
+    def update(self, n_steps: int = 1) -> dict:
+        """Run ``n_steps`` learning steps on what was observed; returns statistics."""
+        return {}
+
+    @property
+    def ready(self) -> bool:
+        """True once ``predict`` gives a model prediction."""
+        return self.scaler.fitted
+
+    # -- prediction -------------------------------------------------------------------------
+    @abstractmethod
+    def predict(self, s: np.ndarray) -> np.ndarray:
+        """Predicted next [u, v, r] for state(s) [u, v, r, delta], SI units."""
+
+    # -- persistence ------------------------------------------------------------------------
+    @abstractmethod
+    def get_state(self) -> Tuple[dict, Dict[str, np.ndarray]]:
+        """(JSON-able hyperparameters and scaler, named float arrays)."""
+
+    @classmethod
+    @abstractmethod
+    def from_state(cls, config: dict, tensors: Dict[str, np.ndarray]) -> 'Method':
+        """Rebuild a method saved by :meth:`get_state`; raise MethodError on any mismatch."""
+
+
+METHODS: Dict[str, type] = {}
+
+
+def register(cls):
+    """Class decorator: make ``cls`` available by its ``name``."""
+    if not cls.name:
+        raise TypeError(f'{cls.__name__} has no name')
+    METHODS[cls.name] = cls
+    return cls
+
+
+def _load_all():
+    # importing the modules registers their methods
+    from ship_ident.learning import baselines, per_ddpg, rls  # noqa: F401
+
+
+def method_names():
+    _load_all()
+    return sorted(METHODS)
+
+
+def make_method(name: str, seed: int = 0, **hyperparameters) -> Method:
+    _load_all()
+    try:
+        cls = METHODS[name]
+    except KeyError:
+        raise MethodError(f'unknown method {name!r}; choose one of {", ".join(sorted(METHODS))}') from None
+    return cls(seed=seed, **hyperparameters)
+
+
+def method_class(name: str) -> type:
+    _load_all()
+    try:
+        return METHODS[name]
+    except KeyError:
+        raise MethodError(f'unknown method {name!r}; choose one of {", ".join(sorted(METHODS))}') from None

@@ -1,0 +1,84 @@
+"""REP 103 conversions at the node boundary: Fossen's NED/FRD (the core) <-> ROS ENU/FLU (topics).
+
+=====================  ==============================  ==========================================
+quantity               core (Fossen 2011, CSV)         ROS message (REP 103)
+=====================  ==============================  ==========================================
+surge u                body x forward                  twist.linear.x = u
+sway v                 body y to starboard             twist.linear.y = -v   (y to port)
+yaw rate r             about z down (to starboard +)   twist.angular.z = -r  (about z up)
+North, East x, y       x North, y East                 pose.position.x = y (East), .y = x (North)
+heading psi            clockwise from North            yaw = pi/2 - psi (counter-clockwise from East)
+rudder delta           + turns the ship to starboard   /ship/rudder = delta (unchanged: the blade's
+                                                       rotation about the body z-up axis, REP 103
+                                                       positive, swings the trailing edge to
+                                                       starboard and turns the ship to starboard)
+=====================  ==============================  ==========================================
+
+Every function here is pure arithmetic (no rclpy), so both directions are tested without ROS.
+"""
+from __future__ import annotations
+
+import math
+from typing import Tuple
+
+
+def body_frd_to_flu(u: float, v: float, r: float) -> Tuple[float, float, float]:
+    """(u, v, r) in FRD (Fossen) -> (linear.x, linear.y, angular.z) in FLU (REP 103)."""
+    return float(u), -float(v), -float(r)
+
+
+def body_flu_to_frd(vx: float, vy: float, wz: float) -> Tuple[float, float, float]:
+    """(linear.x, linear.y, angular.z) in FLU -> (u, v, r) in FRD."""
+    return float(vx), -float(vy), -float(wz)
+
+
+def ned_to_enu(x_north: float, y_east: float) -> Tuple[float, float]:
+    """NED position (x North, y East) -> ENU (x East, y North)."""
+    return float(y_east), float(x_north)
+
+
+def enu_to_ned(x_east: float, y_north: float) -> Tuple[float, float]:
+    """ENU position (x East, y North) -> NED (x North, y East)."""
+    return float(y_north), float(x_east)
+
+
+def heading_to_yaw(psi: float) -> float:
+    """Heading (clockwise from North, rad) -> ENU yaw (counter-clockwise from East, rad), not wrapped."""
+    return math.pi / 2.0 - float(psi)
+
+
+def yaw_to_heading(yaw: float) -> float:
+    """ENU yaw -> heading clockwise from North (rad), not wrapped."""
+    return math.pi / 2.0 - float(yaw)
+
+
+def yaw_to_quaternion(yaw: float) -> Tuple[float, float, float, float]:
+    """Rotation about z-up by ``yaw`` -> quaternion (x, y, z, w)."""
+    h = 0.5 * float(yaw)
+    return 0.0, 0.0, math.sin(h), math.cos(h)
+
+
+def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
+    """Yaw (rotation about z-up) of a quaternion (x, y, z, w), in (-pi, pi]."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def rudder_to_ros(delta: float) -> float:
+    """Core rudder angle (rad, + to starboard turn) -> /ship/rudder value (rad): the same number."""
+    return float(delta)
+
+
+def rudder_from_ros(value: float) -> float:
+    """/ship/rudder value (rad) -> core rudder angle (rad)."""
+    return float(value)
+
+
+def stamp_to_sec(stamp) -> float:
+    """builtin_interfaces/Time -> float seconds."""
+    return float(stamp.sec) + 1e-9 * float(stamp.nanosec)
+
+
+def sec_to_stamp_fields(t: float) -> Tuple[int, int]:
+    """Float seconds (>= 0) -> (sec, nanosec) of a builtin_interfaces/Time."""
+    ns = int(round(float(t) * 1e9))
+    return ns // 1_000_000_000, ns % 1_000_000_000
