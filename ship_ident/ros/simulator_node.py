@@ -1,10 +1,295 @@
-"""The ``simulator`` node: not implemented yet."""
+"""The ``simulator`` node: a Mariner or USV maneuver published at its sample rate.
+
+``ros2 run ship_ident simulator [--ros-args -p ship:=usv -p maneuver:=random ...]``
+
+It steps :class:`ship_ident.maneuvers.ManeuverRun` (the pure-Python core, Fossen NED/FRD) once per
+sample interval ``1/rate_hz`` and publishes each sample, converted to REP 103 by
+:mod:`ship_ident.ros.conversions` (the only place where frames change):
+
+=================  ========================  ====================================================
+topic              type                      content
+=================  ========================  ====================================================
+``ship/state``     geometry_msgs/TwistStamped body twist (FLU): linear.x = u, linear.y = -v,
+                                             angular.z = -r; frame_id ``base_link``
+``ship/rudder``    std_msgs/Float64          rudder angle delta (rad, + turns to starboard)
+``ship/odom``      nav_msgs/Odometry         pose in ``odom`` (ENU: x East, y North, yaw = pi/2 -
+                                             psi), child ``base_link``, twist as ``ship/state``
+``/clock``         rosgraph_msgs/Clock       the simulation time, when ``publish_clock`` is true
+=================  ========================  ====================================================
+
+The topic names are relative, so in the root namespace they are ``/ship/state`` etc.; remap or
+push a namespace as usual. Publishers are reliable, keep-last 100 (/clock: keep-last 10).
+
+Time. Every header stamp is the simulation time ``t`` of its sample: the first sample is stamped
+0.0 s, the k-th ``k / rate_hz`` — the same ``t`` as the CSV of ``ship-ident simulate``. These are
+not wall-clock times: a node that wants its own clock to agree with the stamps runs with
+``use_sim_time:=true`` and this node's ``publish_clock:=true`` (the default), which publishes
+``/clock = t`` just before each sample. Consumers that only difference stamps (the identifier) work
+either way. The node's own pacing always uses the steady wall clock.
+
+Pacing. Sample k is due at wall time ``start + k / (rate_hz * real_time_factor)``. A steady timer
+wakes at that period (at most every 2 ms) and publishes every sample that is due, so the mean rate
+holds even at a few hundred Hz of wall rate where single timer periods jitter. If the node falls
+more than one wall second behind (an overloaded machine), it says so once and continues from
+"now" instead of bursting. ``real_time_factor`` may be changed while running.
+
+Start and end. With ``wait_for_subscribers_s`` > 0 the node first waits (up to that many wall
+seconds, watching the subscriber counts, not sleeping blindly) until every one of its topics has a
+subscriber, so that a consumer started beside it sees the first sample. With ``duration_s`` > 0 it
+publishes the samples t = 0, dt, ... up to duration_s (``floor(duration_s * rate_hz) + 1`` of them, the
+rows ``simulate`` gives for that duration),
+waits until the matched reliable subscribers have acknowledged them (at most 2 s; nothing is
+waited for when there is none), and exits with status 0. With ``duration_s`` = 0 it runs until
+stopped. SIGINT or SIGTERM stop it cleanly (status 0). A bad parameter value is one error line on
+stderr and exit status 2.
+"""
+import math
 import sys
+import time
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import TwistStamped
+from nav_msgs.msg import Odometry
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_msgs.msg import Float64
+
+from ship_ident.errors import ShipIdentError
+from ship_ident.maneuvers import ManeuverRun     # the core (no rclpy); ManeuverError on bad input
+from ship_ident.ros import conversions as cv
+from ship_ident.ros import params
+
+NODE_NAME = 'simulator'
+
+PARAMETERS = (
+    params.ParamSpec('ship', 'mariner', 'ship model: the Mariner class cargo ship (Fossen 2011) or the USV',
+                     choices=('mariner', 'usv'), read_only=True),
+    params.ParamSpec('maneuver', 'zigzag', 'rudder program: zigzag angle/heading, turning circle at angle, or '
+                     'random multi-step excitation (keeps exciting the ship for any duration)',
+                     choices=('zigzag', 'turning', 'random'), read_only=True),
+    params.ParamSpec('angle_deg', 20.0, 'rudder angle of the maneuver (deg; zigzag and turning: the commanded '
+                     'angle, positive = starboard first; random: the largest step); at most the ship\'s rudder limit',
+                     range=(-90.0, 90.0), read_only=True),
+    params.ParamSpec('heading_deg', 0.0, 'zigzag heading change that reverses the rudder (deg); '
+                     '0 = the same as angle_deg (a 20/20 zigzag); ignored by the other maneuvers',
+                     range=(0.0, 180.0), read_only=True),
+    params.ParamSpec('rate_hz', 10.0, 'output sample rate (Hz, simulation time): one sample every 1/rate_hz s',
+                     range=(0.01, 1000.0), read_only=True),
+    params.ParamSpec('duration_s', 0.0, 'simulated seconds to publish, then exit with status 0 '
+                     '(samples t = 0 .. duration_s); 0 = run until stopped', range=(0.0, 1.0e7), read_only=True),
+    params.ParamSpec('noise', 'none', 'measurement noise level of Zhu et al. (2023) Eq. 20 (nlv1/2/3: k0 = '
+                     '1/5/10 %)', choices=('none', 'nlv1', 'nlv2', 'nlv3'), read_only=True),
+    params.ParamSpec('seed', 0, 'seed of the measurement noise and the random maneuver',
+                     range=(0, 2**31 - 1), read_only=True),
+    params.ParamSpec('real_time_factor', 1.0, 'simulated seconds per wall second (10 = ten times faster than '
+                     'the wall clock); may be changed while running', range=(0.01, 10000.0)),
+    params.ParamSpec('publish_clock', True, 'publish /clock (rosgraph_msgs/Clock) = the simulation time, for '
+                     'use_sim_time in other nodes', read_only=True),
+    params.ParamSpec('wait_for_subscribers_s', 0.0, 'before the first sample, wait up to this many wall '
+                     'seconds until every topic has a subscriber (0 = start at once)',
+                     range=(0.0, 3600.0), read_only=True),
+    params.ParamSpec('log_period_s', 10.0, 'simulated seconds between log lines of what is published '
+                     '(0 = quiet)', range=(0.0, 1.0e7)),
+)
+
+_MIN_TIMER_PERIOD_S = 0.002     # the pacing timer never wakes more often than this
+_MAX_LAG_S = 1.0                # behind by more than this (wall): continue from now, do not burst
+_ACK_TIMEOUT_S = 2.0            # at the end, wait at most this long for subscribers' acknowledgements
+
+
+def _stamp(t: float) -> Time:
+    sec, nanosec = cv.sec_to_stamp_fields(t)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+class SimulatorNode(Node):
+    """Steps a :class:`~ship_ident.maneuvers.ManeuverRun` and publishes each sample (REP 103)."""
+
+    def __init__(self):
+        super().__init__(NODE_NAME)
+        # raises ParamsError (a ShipIdentError) on a bad value; main() turns it into exit status 2
+        self.params = params.declare(self, PARAMETERS, on_change=self._on_parameters_changed)
+        p = self.params.values()
+
+        self.run = ManeuverRun(ship=p['ship'], maneuver=p['maneuver'], angle_deg=p['angle_deg'],
+                               heading_deg=p['heading_deg'] or None, rate_hz=p['rate_hz'],
+                               noise=p['noise'], seed=p['seed'])
+        self.rate_hz = p['rate_hz']
+        # samples t = 0, dt, ..., <= duration_s: as many as simulate(duration_s=...) returns
+        self.n_total = (int(math.floor(p['duration_s'] * self.rate_hz + 1e-9)) + 1) if p['duration_s'] > 0 else None
+
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_state = self.create_publisher(TwistStamped, 'ship/state', qos)
+        self.pub_rudder = self.create_publisher(Float64, 'ship/rudder', qos)
+        self.pub_odom = self.create_publisher(Odometry, 'ship/odom', qos)
+        self.pub_clock = (self.create_publisher(ClockMsg, '/clock', QoSProfile(depth=10))
+                          if p['publish_clock'] else None)
+
+        self.published = 0              # samples published so far
+        self.finished = Future()        # done when the last sample of duration_s is out
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._wall0 = None              # monotonic time at which sample `self._k0` was due
+        self._k0 = 0
+        self._next_log_t = 0.0
+        self._lag_warned = False
+        self._started_wall = None
+        self._timer = None
+        self._wait_deadline = time.monotonic() + p['wait_for_subscribers_s']
+        if p['wait_for_subscribers_s'] > 0:
+            self.get_logger().info(f'waiting up to {p["wait_for_subscribers_s"]:g} s for subscribers')
+            self._wait_timer = self.create_timer(0.01, self._wait_for_subscribers, clock=self._steady)
+        else:
+            self._start()
+
+    # -- start and pacing -----------------------------------------------------------------------
+
+    def _sample_publishers(self):
+        return [pub for pub in (self.pub_state, self.pub_rudder, self.pub_odom, self.pub_clock) if pub]
+
+    def _wait_for_subscribers(self):
+        ready = all(pub.get_subscription_count() > 0 for pub in self._sample_publishers())
+        if ready or time.monotonic() >= self._wait_deadline:
+            if not ready:
+                self.get_logger().warning('no subscriber on every topic yet; starting anyway')
+            self.destroy_timer(self._wait_timer)
+            self._start()
+
+    def _start(self):
+        p = self.params.values()
+        heading = p['heading_deg'] or p['angle_deg']
+        maneuver = {'zigzag': f'{p["angle_deg"]:g}/{heading:g} zigzag',
+                    'turning': f'{p["angle_deg"]:g} deg turning circle',
+                    'random': f'random rudder steps up to {p["angle_deg"]:g} deg'}[p['maneuver']]
+        until = f'{p["duration_s"]:g} s' if self.n_total else 'until stopped'
+        self.get_logger().info(
+            f'{p["ship"]}: {maneuver}, {self.rate_hz:g} Hz, noise {p["noise"]}, seed {p["seed"]}, '
+            f'{until}, {p["real_time_factor"]:g}x real time')
+        self._started_wall = time.monotonic()
+        self._anchor(self._started_wall)
+        self._publish_due()
+        self._make_timer()
+
+    def _anchor(self, now: float) -> None:
+        """Sample `self.published` is due at wall time `now`."""
+        self._wall0, self._k0 = now, self.published
+
+    def _wall_rate(self) -> float:
+        return self.rate_hz * self.params['real_time_factor']
+
+    def _make_timer(self):
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+        period = max(1.0 / self._wall_rate(), _MIN_TIMER_PERIOD_S)
+        self._timer = self.create_timer(period, self._publish_due, clock=self._steady)
+
+    def _on_parameters_changed(self, changed):
+        if 'real_time_factor' in changed and self._timer is not None:
+            self._anchor(time.monotonic())      # keep the samples so far, continue at the new pace
+            self._make_timer()
+            self.get_logger().info(f'real_time_factor = {changed["real_time_factor"]:g}')
+
+    def _publish_due(self):
+        if self.finished.done():
+            return
+        now = time.monotonic()
+        due = self._k0 + int(math.floor((now - self._wall0) * self._wall_rate())) + 1
+        if self.n_total is not None:
+            due = min(due, self.n_total)
+        lag_s = (due - self.published) / self._wall_rate()
+        if lag_s > _MAX_LAG_S:
+            if not self._lag_warned:
+                self.get_logger().warning(
+                    f'cannot keep {self._wall_rate():g} samples per wall second; continuing from now '
+                    f'(real_time_factor is too high for this machine)')
+                self._lag_warned = True
+            self._anchor(now)
+            due = self.published + 1
+        while self.published < due:
+            self._publish(self.run.step())
+            self.published += 1
+        if self.n_total is not None and self.published >= self.n_total:
+            self.destroy_timer(self._timer)
+            self._timer = None
+            wall = time.monotonic() - self._started_wall
+            self.get_logger().info(f'published {self.published} samples (t = 0 .. {self._last_t:g} s) in '
+                                   f'{wall:.2f} s wall')
+            self.finished.set_result(True)
+
+    # -- messages -------------------------------------------------------------------------------
+
+    def _publish(self, s):
+        """Publish one core sample ``s`` (t u v r psi x y delta, NED/FRD) as REP 103 messages."""
+        stamp = _stamp(s.t)
+        self._last_t = s.t
+        if self.pub_clock is not None:
+            self.pub_clock.publish(ClockMsg(clock=stamp))
+        vx, vy, wz = cv.body_frd_to_flu(s.u, s.v, s.r)
+
+        state = TwistStamped()
+        state.header.stamp = stamp
+        state.header.frame_id = 'base_link'
+        state.twist.linear.x, state.twist.linear.y, state.twist.angular.z = vx, vy, wz
+        self.pub_state.publish(state)
+
+        self.pub_rudder.publish(Float64(data=cv.rudder_to_ros(s.delta)))
+
+        odom = Odometry()
+        odom.header.stamp = stamp
+        odom.header.frame_id = 'odom'
+        odom.child_frame_id = 'base_link'
+        odom.pose.pose.position.x, odom.pose.pose.position.y = cv.ned_to_enu(s.x, s.y)
+        q = odom.pose.pose.orientation
+        q.x, q.y, q.z, q.w = cv.yaw_to_quaternion(cv.heading_to_yaw(s.psi))
+        odom.twist.twist = state.twist
+        self.pub_odom.publish(odom)
+
+        period = self.params['log_period_s']
+        if period > 0 and s.t >= self._next_log_t - 1e-9:
+            self._next_log_t = s.t + period
+            self.get_logger().info(
+                f't {s.t:8.1f} s  u {s.u:7.3f} m/s  v {s.v:7.3f} m/s  r {math.degrees(s.r):7.3f} deg/s  '
+                f'psi {math.degrees(s.psi):8.2f} deg  delta {math.degrees(s.delta):6.2f} deg  '
+                f'N {s.x:9.1f} m  E {s.y:9.1f} m')
+
+    def wait_for_acknowledgements(self, timeout_s: float = _ACK_TIMEOUT_S) -> bool:
+        """True when every matched reliable subscriber has acknowledged every sample (bounded wait)."""
+        deadline = time.monotonic() + timeout_s
+        ok = True
+        for pub in self._sample_publishers():
+            left = max(0.0, deadline - time.monotonic())
+            if pub.get_subscription_count() > 0:
+                ok = pub.wait_for_all_acked(Duration(seconds=left)) and ok
+        return ok
 
 
 def main(args=None):
-    print('ship_ident simulator: not implemented yet', file=sys.stderr)
-    return 3
+    rc = 0
+    try:
+        rclpy.init(args=args)
+        node = None
+        try:
+            node = SimulatorNode()
+            rclpy.spin_until_future_complete(node, node.finished)
+            if node.finished.done():
+                node.wait_for_acknowledgements()
+        except ShipIdentError as exc:
+            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+            rc = 2
+        finally:
+            if node is not None:
+                node.destroy_node()
+            if rclpy.ok():
+                rclpy.shutdown()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass        # SIGINT / SIGTERM: a clean stop
+    return rc
 
 
 if __name__ == '__main__':

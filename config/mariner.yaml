@@ -1,0 +1,18 @@
+# Parameters of the `simulator` node for the Mariner class cargo ship (Fossen 2011; Chislett &
+# Strom-Tejsen 1965): the built-in defaults, a 20/20 zigzag at 10 Hz.
+#   ros2 run ship_ident simulator --ros-args --params-file $(ros2 pkg prefix ship_ident)/share/ship_ident/config/mariner.yaml
+# Frames and topics: see ship_ident/ros/simulator_node.py (REP 103: body FLU, world ENU).
+simulator:
+  ros__parameters:
+    ship: mariner            # mariner | usv
+    maneuver: zigzag         # zigzag | turning | random
+    angle_deg: 20.0          # rudder angle (deg), + = starboard first; Mariner limit 40 deg
+    heading_deg: 0.0         # zigzag heading change reversing the rudder (deg); 0 = angle_deg
+    rate_hz: 10.0            # output sample rate (Hz), the paper's 10 Hz
+    duration_s: 0.0          # simulated seconds, then exit; 0 = run until stopped
+    noise: none              # none | nlv1 | nlv2 | nlv3 (Zhu et al. 2023, Eq. 20)
+    seed: 0                  # noise and random-maneuver seed
+    real_time_factor: 1.0    # simulated seconds per wall second
+    publish_clock: true      # publish /clock for use_sim_time consumers
+    wait_for_subscribers_s: 0.0   # wait up to this long for subscribers before the first sample
+    log_period_s: 10.0       # simulated seconds between log lines (0 = quiet)
