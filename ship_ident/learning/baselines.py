@@ -1,1 +1,722 @@
-"""(being written)"""
+"""Baselines every result of ship_ident is compared with, behind the :class:`~ship_ident.learning.base.Method` interface.
+
+All of them learn from transitions ``(S, S_next)`` (SI units, state ``[u, v, r, delta]``), fit the
+MaxAbs scaler of Eq. 21 (Zhu et al. 2023) on the training states ``S``, work internally in those
+normalised units, and predict the next ``[u, v, r]`` in SI units.
+
+=============  ==================================================================================
+name           model
+=============  ==================================================================================
+persistence    ``s(t+1) = s(t)``: no parameters. Every table reports it; skill is measured against it.
+arx            linear least squares of the normalised next state on ``[u, v, r, delta, 1]`` (ARX of
+               order 1, Ljung 1999, ch. 4.2), solved from accumulated normal equations.
+poly3          least squares of the normalised increment ``s(t+1) - s(t)`` on all 35 monomials of the
+               normalised ``u, v, r, delta`` up to degree 3: the regression form of a third-order
+               Abkowitz (1964) model (Zhu et al. 2023, Eq. 4; the Mariner model of Fossen 2011 is
+               itself such a polynomial), ridge-regularised.
+mlp            supervised MLP (2 hidden layers of 128, the actor's width, Zhu et al. 2023 sec. 3.3),
+               MSE on the increment in units of its training standard deviation (residual head),
+               Adam (Kingma & Ba 2015) with cosine learning-rate decay (Loshchilov & Hutter 2017).
+lstm           LSTM in the style of Jiang et al. (2022), the paper's comparison: the last
+               ``context_length`` normalised states in, the next ``[u, v, r]`` out (here as a
+               residual on the last state by default; ``residual=False`` predicts the state itself).
+=============  ==================================================================================
+
+``arx`` and ``poly3`` also learn online: ``observe`` accumulates the normal equations (the first
+``warmup`` transitions are buffered to fit the scaler), ``update`` solves them.
+
+The neural baselines predict with a NumPy forward pass of the trained weights (no torch at
+prediction time, a few microseconds per state); torch is imported only by ``fit``.
+"""
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ship_ident.learning.base import Method, MethodError, register
+from ship_ident.learning.scaler import MaxAbsScaler, ScalerError
+
+N_STATE = 4
+N_OUT = 3
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers shared by the methods (and by the RLS of learning/rls.py)
+# ---------------------------------------------------------------------------------------------
+def check_transitions(S, S_next) -> Tuple[np.ndarray, np.ndarray]:
+    """Validate a transition set: two finite (M, 4) float arrays with M ≥ 1."""
+    S = np.asarray(S, dtype=float)
+    S_next = np.asarray(S_next, dtype=float)
+    if S.ndim != 2 or S.shape[1] != N_STATE:
+        raise MethodError(f'S must have shape (M, {N_STATE}), got {S.shape}')
+    if S_next.ndim != 2 or S_next.shape[1] < N_OUT or S_next.shape[0] != S.shape[0]:
+        raise MethodError(f'S_next must have shape ({S.shape[0]}, {N_STATE}), got {S_next.shape}')
+    if S.shape[0] == 0:
+        raise MethodError('no transitions to learn from')
+    if not (np.all(np.isfinite(S)) and np.all(np.isfinite(S_next[:, :N_OUT]))):
+        raise MethodError('transitions contain NaN or infinite values')
+    return S, S_next[:, :N_OUT]
+
+
+def _monomial_exponents(n_vars: int, degree: int) -> List[Tuple[int, ...]]:
+    """Index tuples of all monomials up to ``degree``: (), (0,), (1,), ..., (0, 0), (0, 1), ..."""
+    out: List[Tuple[int, ...]] = [()]
+    for d in range(1, degree + 1):
+        out.extend(itertools.combinations_with_replacement(range(n_vars), d))
+    return out
+
+
+_MONOMIALS: Dict[Tuple[int, int], List[Tuple[int, ...]]] = {}
+
+
+def poly_feature_names(names: Sequence[str] = ('u', 'v', 'r', 'delta'), degree: int = 3) -> List[str]:
+    """Readable names of :func:`poly_features`' columns, e.g. ``1, u, v, ..., u*u*r``."""
+    return ['1' if not m else '*'.join(names[i] for i in m) for m in _monomial_exponents(len(names), degree)]
+
+
+def poly_features(X_norm, degree: int = 3) -> np.ndarray:
+    """All monomials of the columns of ``X_norm`` up to ``degree``, constant first.
+
+    ``X_norm`` is (4,) or (N, 4) (normalised ``u, v, r, delta``); the result is (35,) or (N, 35) for
+    degree 3 (C(4+3, 3) = 35 terms), ordered as :func:`poly_feature_names`. Used by ``poly3`` and by
+    the online RLS identifier.
+    """
+    X = np.asarray(X_norm, dtype=float)
+    single = X.ndim == 1
+    X2 = X.reshape(1, -1) if single else X
+    key = (X2.shape[1], int(degree))
+    mons = _MONOMIALS.get(key)
+    if mons is None:
+        mons = _MONOMIALS[key] = _monomial_exponents(*key)
+    cols = np.empty((X2.shape[0], len(mons)))
+    cols[:, 0] = 1.0
+    # build degree by degree, reusing the lower-degree products
+    index = {(): 0}
+    for j, m in enumerate(mons[1:], start=1):
+        cols[:, j] = cols[:, index[m[:-1]]] * X2[:, m[-1]]
+        index[m] = j
+    return cols[0] if single else cols
+
+
+def _fit_scaler(S: np.ndarray) -> MaxAbsScaler:
+    try:
+        return MaxAbsScaler().fit(S)
+    except ScalerError as exc:
+        raise MethodError(str(exc)) from None
+
+
+def _scaler_from_config(config: dict) -> MaxAbsScaler:
+    try:
+        sc = MaxAbsScaler.from_dict(config.get('scaler'))
+    except ScalerError as exc:
+        raise MethodError(str(exc)) from None
+    if sc.fitted and sc.scale.size != N_STATE:
+        raise MethodError(f'scaler has {sc.scale.size} columns, expected {N_STATE}')
+    return sc
+
+
+def _as_states(s, context_length: int = 1) -> Tuple[np.ndarray, bool]:
+    """(batch array, was_single) for a state (4,) / batch (N, 4), or windows (L, 4) / (N, L, 4)."""
+    s = np.asarray(s, dtype=float)
+    if context_length == 1:
+        if s.shape == (N_STATE,):
+            return s.reshape(1, N_STATE), True
+        if s.ndim == 2 and s.shape[1] == N_STATE:
+            return s, False
+        raise MethodError(f'expected a state (4,) or a batch (N, 4), got shape {s.shape}')
+    L = context_length
+    if s.shape == (L, N_STATE):
+        return s.reshape(1, L, N_STATE), True
+    if s.ndim == 3 and s.shape[1:] == (L, N_STATE):
+        return s, False
+    raise MethodError(f'this method takes windows of the last {L} states: shape ({L}, 4) or (N, {L}, 4), '
+                      f'got {s.shape}')
+
+
+def _check_tensors(tensors: Dict[str, np.ndarray], expected: Dict[str, Tuple[int, ...]]):
+    for name, shape in expected.items():
+        if name not in tensors:
+            raise MethodError(f'tensor {name!r} is missing')
+        got = tuple(np.asarray(tensors[name]).shape)
+        if got != tuple(shape):
+            raise MethodError(f'tensor {name!r} has shape {got}, expected {tuple(shape)}')
+        if not np.all(np.isfinite(tensors[name])):
+            raise MethodError(f'tensor {name!r} holds NaN or infinite values')
+    extra = set(tensors) - set(expected)
+    if extra:
+        raise MethodError(f'unexpected tensor(s) {", ".join(sorted(extra))}')
+
+
+def _hp(config: dict, key: str, default, kind):
+    try:
+        return kind(config.get(key, default))
+    except (TypeError, ValueError):
+        raise MethodError(f'hyperparameter {key}={config.get(key)!r} is not a valid {kind.__name__}') from None
+
+
+def contiguous_segments(S: np.ndarray, S_next: np.ndarray) -> List[Tuple[int, int]]:
+    """Split a transition array into runs where ``S[i+1, :3] == S_next[i, :3]`` (one time series).
+
+    :func:`ship_ident.data.transitions` concatenates the pairs of several files and drops pairs
+    across gaps; sequence models use this to rebuild the histories without crossing those joins.
+    Returns ``[(start, stop), ...]`` row ranges.
+    """
+    if len(S) == 0:
+        return []
+    same = np.all(np.asarray(S)[1:, :N_OUT] == np.asarray(S_next)[:-1, :N_OUT], axis=1)
+    breaks = np.flatnonzero(~same) + 1
+    bounds = np.concatenate([[0], breaks, [len(S)]])
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+def windows(states: np.ndarray, L: int) -> np.ndarray:
+    """(N, L, k) windows ending at each row of ``states`` (N, k); the start is padded with row 0."""
+    states = np.asarray(states, dtype=float)
+    n = states.shape[0]
+    idx = np.arange(n)[:, None] + np.arange(-L + 1, 1)[None, :]
+    return states[np.clip(idx, 0, None)]
+
+
+# ---------------------------------------------------------------------------------------------
+# persistence
+# ---------------------------------------------------------------------------------------------
+@register
+class Persistence(Method):
+    """``s(t+1) = s(t)``. Fits only the scaler (so that its metrics can be normalised)."""
+
+    name = 'persistence'
+
+    def __init__(self, seed: int = 0, **hyperparameters):
+        super().__init__(seed=seed)
+        if hyperparameters:
+            raise MethodError(f'persistence takes no hyperparameters, got {", ".join(hyperparameters)}')
+
+    def fit(self, S, S_next, budget_s=None, callback=None):
+        S, _ = check_transitions(S, S_next)
+        self.scaler = _fit_scaler(S)
+        return {'n_transitions': int(S.shape[0])}
+
+    def observe(self, s, s_next):
+        s = np.asarray(s, dtype=float).reshape(1, N_STATE)
+        if not np.all(np.isfinite(s)):
+            raise MethodError('state contains NaN or infinite values')
+        m = np.abs(s[0])
+        if self.scaler.fitted:
+            self.scaler.scale = np.maximum(self.scaler.scale, m)
+        else:
+            self.scaler.scale = np.where(m > 0, m, 1.0)
+
+    @property
+    def ready(self):
+        return True
+
+    def predict(self, s):
+        x, single = _as_states(s)
+        out = x[:, :N_OUT].copy()
+        return out[0] if single else out
+
+    def get_state(self):
+        return {'scaler': self.scaler.to_dict()}, {}
+
+    @classmethod
+    def from_state(cls, config, tensors):
+        _check_tensors(tensors, {})
+        m = cls()
+        m.scaler = _scaler_from_config(config)
+        return m
+
+
+# ---------------------------------------------------------------------------------------------
+# linear-in-the-parameters least squares: arx and poly3
+# ---------------------------------------------------------------------------------------------
+class _LeastSquares(Method):
+    """Least squares ``y = Φ(x_norm) θ`` from accumulated normal equations ``A = ΦᵀΦ``, ``B = ΦᵀY``.
+
+    ``fit`` and ``observe`` + ``update`` give the same solution. Ridge: ``(A/M + λ I') θ = B/M``
+    with ``I'`` the identity without the constant term, i.e. λ is relative to the mean square of
+    the (normalised, so O(1)) features.
+    """
+
+    increment: bool = False
+    defaults = {'ridge': 0.0, 'warmup': 100}
+
+    def __init__(self, seed: int = 0, **hyperparameters):
+        super().__init__(seed=seed)
+        unknown = set(hyperparameters) - set(self.defaults)
+        if unknown:
+            raise MethodError(f'{self.name}: unknown hyperparameter(s) {", ".join(sorted(unknown))}; '
+                              f'known: {", ".join(sorted(self.defaults))}')
+        hp = dict(self.defaults, **hyperparameters)
+        self.ridge = _hp(hp, 'ridge', 0.0, float)
+        self.warmup = _hp(hp, 'warmup', 100, int)
+        if not (self.ridge >= 0 and math.isfinite(self.ridge)):
+            raise MethodError(f'{self.name}: ridge must be ≥ 0, got {self.ridge}')
+        if self.warmup < 1:
+            raise MethodError(f'{self.name}: warmup must be ≥ 1, got {self.warmup}')
+        p = self.n_features
+        self.A = np.zeros((p, p))
+        self.B = np.zeros((p, N_OUT))
+        self.count = 0
+        self.theta: Optional[np.ndarray] = None
+        self._pending: List[Tuple[np.ndarray, np.ndarray]] = []
+
+    # subclasses: feature map of normalised states
+    n_features: int = 0
+
+    def features(self, Xn: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def _targets(self, S, Y):
+        sc = self.scaler.scale[:N_OUT]
+        return (Y - S[:, :N_OUT]) / sc if self.increment else Y / sc
+
+    def _accumulate(self, S, Y):
+        Phi = self.features(self.scaler.transform(S))
+        T = self._targets(S, Y)
+        self.A += Phi.T @ Phi
+        self.B += Phi.T @ T
+        self.count += S.shape[0]
+
+    def _solve(self):
+        if self.count == 0:
+            return
+        p = self.n_features
+        reg = np.full(p, self.ridge)
+        reg[0] = 0.0                      # the constant term is not penalised
+        A = self.A / self.count + np.diag(reg)
+        B = self.B / self.count
+        try:
+            self.theta = np.linalg.solve(A, B)
+        except np.linalg.LinAlgError:
+            self.theta = np.linalg.lstsq(A, B, rcond=None)[0]
+
+    def fit(self, S, S_next, budget_s=None, callback=None):
+        S, Y = check_transitions(S, S_next)
+        self.scaler = _fit_scaler(S)
+        self.A[:] = 0.0
+        self.B[:] = 0.0
+        self.count = 0
+        self._pending = []
+        self._accumulate(S, Y)
+        self._solve()
+        Tn = self._targets(S, Y)
+        resid = self.features(self.scaler.transform(S)) @ self.theta - Tn
+        log = {'n_transitions': int(S.shape[0]), 'train_rmse_target': [float(v) for v in np.sqrt(np.mean(resid ** 2, axis=0))],
+               'condition_number': float(np.linalg.cond(self.A / self.count))}
+        if callback is not None:
+            callback(dict(log, step=1))
+        return log
+
+    def observe(self, s, s_next):
+        s = np.asarray(s, dtype=float).reshape(N_STATE)
+        y = np.asarray(s_next, dtype=float).reshape(-1)[:N_OUT]
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(y))):
+            raise MethodError('transition contains NaN or infinite values')
+        if not self.scaler.fitted:
+            self._pending.append((s, y))
+            if len(self._pending) < self.warmup:
+                return
+            S = np.array([p[0] for p in self._pending])
+            Y = np.array([p[1] for p in self._pending])
+            self._pending = []
+            self.scaler = _fit_scaler(S)
+            self._accumulate(S, Y)
+            return
+        self._accumulate(s.reshape(1, -1), y.reshape(1, -1))
+
+    def update(self, n_steps=1):
+        self._solve()
+        return {'n_transitions': self.count}
+
+    @property
+    def ready(self):
+        return self.theta is not None and self.scaler.fitted
+
+    def predict(self, s):
+        if not self.ready:
+            raise MethodError(f'{self.name}: predict called before the model was fitted')
+        x, single = _as_states(s)
+        y = self.features(x / self.scaler.scale) @ self.theta * self.scaler.scale[:N_OUT]
+        if self.increment:
+            y = y + x[:, :N_OUT]
+        return y[0] if single else y
+
+    def get_state(self):
+        config = {'ridge': self.ridge, 'warmup': self.warmup, 'count': self.count,
+                  'scaler': self.scaler.to_dict()}
+        tensors = {'A': self.A.copy(), 'B': self.B.copy()}
+        if self.theta is not None:
+            tensors['theta'] = self.theta.copy()
+        return config, tensors
+
+    @classmethod
+    def from_state(cls, config, tensors):
+        if not isinstance(config, dict):
+            raise MethodError(f'{cls.name}: config is not a mapping')
+        m = cls(ridge=_hp(config, 'ridge', cls.defaults['ridge'], float),
+                warmup=_hp(config, 'warmup', cls.defaults['warmup'], int))
+        m.scaler = _scaler_from_config(config)
+        p = m.n_features
+        expected = {'A': (p, p), 'B': (p, N_OUT)}
+        if 'theta' in tensors:
+            expected['theta'] = (p, N_OUT)
+        _check_tensors(tensors, expected)
+        m.A = np.array(tensors['A'], dtype=float)
+        m.B = np.array(tensors['B'], dtype=float)
+        m.count = _hp(config, 'count', 0, int)
+        m.theta = np.array(tensors['theta'], dtype=float) if 'theta' in tensors else None
+        return m
+
+
+@register
+class ARX(_LeastSquares):
+    """Linear ARX: ``s_norm(t+1) = Θᵀ [u, v, r, delta, 1]_norm`` (least squares, no ridge by default)."""
+
+    name = 'arx'
+    increment = False
+    n_features = 5
+    defaults = {'ridge': 0.0, 'warmup': 100}
+
+    def features(self, Xn):
+        Xn = np.asarray(Xn, dtype=float)
+        # constant first, as in poly_features (the unpenalised column)
+        return np.concatenate([np.ones(Xn.shape[:-1] + (1,)), Xn], axis=-1)
+
+
+@register
+class Poly3(_LeastSquares):
+    """Third-order polynomial (Abkowitz-type) model of the normalised increment, 35 terms.
+
+    Ridge λ = 1e-9 relative to the O(1) mean square of the normalised features: enough to keep the
+    normal equations solvable when a maneuver does not excite every monomial (in a zigzag u ≈ 1,
+    so 1, u, u², u³ are nearly collinear; condition numbers reach 1e10–1e12), small enough to
+    recover an exactly polynomial system to ~1e-7 (see test/learning/test_baselines.py).
+    """
+
+    name = 'poly3'
+    increment = True
+    n_features = 35
+    defaults = {'ridge': 1e-9, 'warmup': 100}
+
+    def features(self, Xn):
+        return poly_features(Xn, 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# neural baselines (torch for training, NumPy for prediction)
+# ---------------------------------------------------------------------------------------------
+def _activation_np(name):
+    if name == 'tanh':
+        return np.tanh
+    if name == 'relu':
+        return lambda z: np.maximum(z, 0.0)
+    if name == 'silu':
+        return lambda z: z / (1.0 + np.exp(-z))
+    raise MethodError(f'unknown activation {name!r} (tanh, relu, silu)')
+
+
+def _increment_sigma(S, Y, scale):
+    d = (Y - S[:, :N_OUT]) / scale[:N_OUT]
+    sd = np.std(d, axis=0)
+    return np.where(sd > 1e-12, sd, 1.0)
+
+
+class _Trainer:
+    """Mini-batch Adam with cosine decay driven by max(step/max_steps, elapsed/budget_s)."""
+
+    def __init__(self, params, lr, max_steps, budget_s):
+        import torch
+        self.torch = torch
+        self.opt = torch.optim.Adam(params, lr=lr)
+        self.lr0 = lr
+        self.max_steps = max(1, int(max_steps))
+        self.budget_s = None if budget_s is None else max(0.0, float(budget_s))
+        self.t0 = time.perf_counter()
+        self.step = 0
+
+    def progress(self):
+        p = self.step / self.max_steps
+        if self.budget_s is not None:
+            p = max(p, (time.perf_counter() - self.t0) / self.budget_s if self.budget_s > 0 else 1.0)
+        return min(1.0, p)
+
+    def set_lr(self):
+        lr = 0.5 * self.lr0 * (1.0 + math.cos(math.pi * self.progress()))
+        for g in self.opt.param_groups:
+            g['lr'] = lr
+        return lr
+
+
+class _NeuralBase(Method):
+    defaults: dict = {}
+
+    def __init__(self, seed: int = 0, **hyperparameters):
+        super().__init__(seed=seed)
+        unknown = set(hyperparameters) - set(self.defaults)
+        if unknown:
+            raise MethodError(f'{self.name}: unknown hyperparameter(s) {", ".join(sorted(unknown))}; '
+                              f'known: {", ".join(sorted(self.defaults))}')
+        self.hp = dict(self.defaults, **hyperparameters)
+        self.weights: Dict[str, np.ndarray] = {}
+        self.sigma = None       # per-DOF std of the normalised increment (residual units)
+
+    @property
+    def ready(self):
+        return bool(self.weights) and self.scaler.fitted
+
+    def _hp_int(self, k, lo=1):
+        v = _hp(self.hp, k, self.defaults[k], int)
+        if v < lo:
+            raise MethodError(f'{self.name}: {k} must be ≥ {lo}, got {v}')
+        return v
+
+    def _hp_float(self, k, lo=0.0):
+        v = _hp(self.hp, k, self.defaults[k], float)
+        if not (math.isfinite(v) and v > lo):
+            raise MethodError(f'{self.name}: {k} must be > {lo}, got {v}')
+        return v
+
+
+@register
+class MLP(_NeuralBase):
+    """Supervised MLP on the increment (residual head): the supervised ceiling of the agent's network.
+
+    Input: normalised state (4); hidden: ``layers`` × ``width`` (2 × 128, the actor's FC width of
+    Zhu et al. 2023, sec. 3.3); output: ``Δs_norm / σΔ`` (3). Loss: MSE. Adam, lr 1e-3 (Kingma &
+    Ba 2015) decayed by a cosine to 0 (Loshchilov & Hutter 2017) over ``max_steps`` or ``budget_s``,
+    whichever ends first; batch 256.
+    """
+
+    name = 'mlp'
+    defaults = {'width': 128, 'layers': 2, 'activation': 'tanh', 'lr': 1e-3, 'batch_size': 256,
+                'max_steps': 20000, 'log_every': 500}
+
+    def _forward_np(self, xn):
+        act = _activation_np(self.hp['activation'])
+        h = xn
+        n = self._hp_int('layers')
+        for i in range(n):
+            h = act(h @ self.weights[f'W{i}'].T + self.weights[f'b{i}'])
+        return h @ self.weights[f'W{n}'].T + self.weights[f'b{n}']
+
+    def fit(self, S, S_next, budget_s=None, callback=None):
+        import torch
+        S, Y = check_transitions(S, S_next)
+        width, layers = self._hp_int('width'), self._hp_int('layers')
+        lr, bs = self._hp_float('lr'), self._hp_int('batch_size')
+        max_steps, log_every = self._hp_int('max_steps'), self._hp_int('log_every')
+        _activation_np(self.hp['activation'])
+        self.scaler = _fit_scaler(S)
+        self.sigma = _increment_sigma(S, Y, self.scaler.scale)
+        X = torch.as_tensor(S / self.scaler.scale, dtype=torch.float32)
+        T = torch.as_tensor((Y - S[:, :N_OUT]) / self.scaler.scale[:N_OUT] / self.sigma, dtype=torch.float32)
+        torch.manual_seed(self.seed)
+        gen = torch.Generator().manual_seed(self.seed)
+        act = {'tanh': torch.nn.Tanh, 'relu': torch.nn.ReLU, 'silu': torch.nn.SiLU}[self.hp['activation']]
+        mods, d = [], N_STATE
+        for _ in range(layers):
+            mods += [torch.nn.Linear(d, width), act()]
+            d = width
+        mods.append(torch.nn.Linear(d, N_OUT))
+        net = torch.nn.Sequential(*mods)
+        tr = _Trainer(net.parameters(), lr, max_steps, budget_s)
+        M = X.shape[0]
+        loss_v = float('nan')
+        log = {'steps': 0, 'loss': []}
+        while tr.progress() < 1.0:
+            lr_now = tr.set_lr()
+            idx = torch.randint(0, M, (min(bs, M),), generator=gen)
+            loss = torch.mean((net(X[idx]) - T[idx]) ** 2)
+            tr.opt.zero_grad()
+            loss.backward()
+            tr.opt.step()
+            tr.step += 1
+            if tr.step % log_every == 0 or tr.step == 1:
+                loss_v = loss.item()
+                log['loss'].append([tr.step, loss_v])
+                if callback is not None:
+                    self._export(net)
+                    callback({'step': tr.step, 'elapsed_s': time.perf_counter() - tr.t0, 'loss': loss_v, 'lr': lr_now})
+        self._export(net)
+        log['steps'] = tr.step
+        log['wall_s'] = time.perf_counter() - tr.t0
+        return log
+
+    def _export(self, net):
+        lin = [m for m in net if hasattr(m, 'weight')]
+        self.weights = {}
+        for i, m in enumerate(lin):
+            self.weights[f'W{i}'] = m.weight.detach().numpy().astype(np.float64).copy()
+            self.weights[f'b{i}'] = m.bias.detach().numpy().astype(np.float64).copy()
+
+    def predict(self, s):
+        if not self.ready:
+            raise MethodError('mlp: predict called before the model was fitted')
+        x, single = _as_states(s)
+        sc = self.scaler.scale
+        y = x[:, :N_OUT] + self._forward_np(x / sc) * (self.sigma * sc[:N_OUT])
+        return y[0] if single else y
+
+    def get_state(self):
+        config = dict(self.hp, scaler=self.scaler.to_dict(), seed=self.seed)
+        tensors = {k: v.copy() for k, v in self.weights.items()}
+        if self.sigma is not None:
+            tensors['sigma'] = np.asarray(self.sigma, dtype=float).copy()
+        return config, tensors
+
+    @classmethod
+    def from_state(cls, config, tensors):
+        if not isinstance(config, dict):
+            raise MethodError('mlp: config is not a mapping')
+        hp = {k: config[k] for k in cls.defaults if k in config}
+        m = cls(seed=_hp(config, 'seed', 0, int), **hp)
+        m.scaler = _scaler_from_config(config)
+        width, layers = m._hp_int('width'), m._hp_int('layers')
+        _activation_np(m.hp['activation'])
+        expected = {'sigma': (N_OUT,)}
+        d = N_STATE
+        for i in range(layers):
+            expected[f'W{i}'] = (width, d)
+            expected[f'b{i}'] = (width,)
+            d = width
+        expected[f'W{layers}'] = (N_OUT, d)
+        expected[f'b{layers}'] = (N_OUT,)
+        _check_tensors(tensors, expected)
+        m.sigma = np.array(tensors['sigma'], dtype=float)
+        m.weights = {k: np.array(v, dtype=float) for k, v in tensors.items() if k != 'sigma'}
+        return m
+
+
+@register
+class LSTM(_NeuralBase):
+    """LSTM baseline in the style of Jiang et al. (2022), the comparison of Zhu et al. (2023).
+
+    Input: the last ``context_length`` normalised states [u, v, r, delta] (10 by default);
+    one LSTM layer of ``hidden`` units (64) and a linear head to the next [u, v, r]. With
+    ``residual=True`` (default) the head predicts the increment over the last state in units of
+    its training standard deviation (as ``mlp``), otherwise the normalised next state itself (the
+    plain form of Jiang et al.). MSE loss, Adam lr 1e-3 with cosine decay, batch 128.
+
+    ``fit`` rebuilds the histories from the transition array (rows where ``S[i+1] == S_next[i]``
+    belong to one time series, :func:`contiguous_segments`); the first windows of a series are
+    padded with its first state, as a live predictor would be at start-up.
+    """
+
+    name = 'lstm'
+    defaults = {'context_length': 10, 'hidden': 64, 'residual': True, 'lr': 1e-3, 'batch_size': 128,
+                'max_steps': 6000, 'log_every': 250}
+
+    def __init__(self, seed: int = 0, **hyperparameters):
+        super().__init__(seed=seed, **hyperparameters)
+        self.context_length = self._hp_int('context_length')
+        self.hp['residual'] = bool(self.hp['residual'])
+
+    def fit(self, S, S_next, budget_s=None, callback=None):
+        import torch
+        S, Y = check_transitions(S, S_next)
+        L, H = self.context_length, self._hp_int('hidden')
+        lr, bs = self._hp_float('lr'), self._hp_int('batch_size')
+        max_steps, log_every = self._hp_int('max_steps'), self._hp_int('log_every')
+        residual = self.hp['residual']
+        self.scaler = _fit_scaler(S)
+        sc = self.scaler.scale
+        self.sigma = _increment_sigma(S, Y, sc) if residual else np.ones(N_OUT)
+        Xw = np.concatenate([windows(S[a:b], L) for a, b in contiguous_segments(S, Y)]) / sc
+        if residual:
+            Tn = (Y - S[:, :N_OUT]) / sc[:N_OUT] / self.sigma
+        else:
+            Tn = Y / sc[:N_OUT]
+        X = torch.as_tensor(Xw, dtype=torch.float32)
+        T = torch.as_tensor(Tn, dtype=torch.float32)
+        torch.manual_seed(self.seed)
+        gen = torch.Generator().manual_seed(self.seed)
+        lstm = torch.nn.LSTM(N_STATE, H, batch_first=True)
+        head = torch.nn.Linear(H, N_OUT)
+        params = list(lstm.parameters()) + list(head.parameters())
+        tr = _Trainer(params, lr, max_steps, budget_s)
+        M = X.shape[0]
+        log = {'steps': 0, 'loss': []}
+        self._modules = (lstm, head)
+        while tr.progress() < 1.0:
+            lr_now = tr.set_lr()
+            idx = torch.randint(0, M, (min(bs, M),), generator=gen)
+            out, _ = lstm(X[idx])
+            loss = torch.mean((head(out[:, -1]) - T[idx]) ** 2)
+            tr.opt.zero_grad()
+            loss.backward()
+            tr.opt.step()
+            tr.step += 1
+            if tr.step % log_every == 0 or tr.step == 1:
+                loss_v = loss.item()
+                log['loss'].append([tr.step, loss_v])
+                if callback is not None:
+                    self._export()
+                    callback({'step': tr.step, 'elapsed_s': time.perf_counter() - tr.t0, 'loss': loss_v, 'lr': lr_now})
+        self._export()
+        del self._modules
+        log['steps'] = tr.step
+        log['wall_s'] = time.perf_counter() - tr.t0
+        return log
+
+    def _export(self):
+        lstm, head = self._modules
+        g = lambda t: t.detach().numpy().astype(np.float64).copy()  # noqa: E731
+        self.weights = {'W_ih': g(lstm.weight_ih_l0), 'W_hh': g(lstm.weight_hh_l0),
+                        'b': g(lstm.bias_ih_l0) + g(lstm.bias_hh_l0),
+                        'W_out': g(head.weight), 'b_out': g(head.bias)}
+
+    def _forward_np(self, xw):
+        """NumPy LSTM (gate order i, f, g, o as torch.nn.LSTM) over (N, L, 4); returns (N, 3)."""
+        W_ih, W_hh, b = self.weights['W_ih'], self.weights['W_hh'], self.weights['b']
+        H = W_hh.shape[1]
+        N = xw.shape[0]
+        h = np.zeros((N, H))
+        c = np.zeros((N, H))
+        gx = xw @ W_ih.T + b          # (N, L, 4H)
+        for k in range(xw.shape[1]):
+            z = gx[:, k] + h @ W_hh.T
+            i = 1.0 / (1.0 + np.exp(-z[:, :H]))
+            f = 1.0 / (1.0 + np.exp(-z[:, H:2 * H]))
+            gg = np.tanh(z[:, 2 * H:3 * H])
+            o = 1.0 / (1.0 + np.exp(-z[:, 3 * H:]))
+            c = f * c + i * gg
+            h = o * np.tanh(c)
+        return h @ self.weights['W_out'].T + self.weights['b_out']
+
+    def predict(self, s):
+        if not self.ready:
+            raise MethodError('lstm: predict called before the model was fitted')
+        x, single = _as_states(s, self.context_length)
+        sc = self.scaler.scale
+        out = self._forward_np(x / sc)
+        if self.hp['residual']:
+            y = x[:, -1, :N_OUT] + out * (self.sigma * sc[:N_OUT])
+        else:
+            y = out * sc[:N_OUT]
+        return y[0] if single else y
+
+    def get_state(self):
+        config = dict(self.hp, scaler=self.scaler.to_dict(), seed=self.seed)
+        tensors = {k: v.copy() for k, v in self.weights.items()}
+        if self.sigma is not None:
+            tensors['sigma'] = np.asarray(self.sigma, dtype=float).copy()
+        return config, tensors
+
+    @classmethod
+    def from_state(cls, config, tensors):
+        if not isinstance(config, dict):
+            raise MethodError('lstm: config is not a mapping')
+        hp = {k: config[k] for k in cls.defaults if k in config}
+        m = cls(seed=_hp(config, 'seed', 0, int), **hp)
+        m.scaler = _scaler_from_config(config)
+        H = m._hp_int('hidden')
+        _check_tensors(tensors, {'W_ih': (4 * H, N_STATE), 'W_hh': (4 * H, H), 'b': (4 * H,),
+                                 'W_out': (N_OUT, H), 'b_out': (N_OUT,), 'sigma': (N_OUT,)})
+        m.sigma = np.array(tensors['sigma'], dtype=float)
+        m.weights = {k: np.array(v, dtype=float) for k, v in tensors.items() if k != 'sigma'}
+        return m
+
