@@ -1,1 +1,643 @@
-"""(being written)"""
+"""Improved PER-DDPG ship-dynamics identification (Zhu et al. 2023) and its ablations.
+
+Registered methods (all one agent, :class:`PerDdpg`, configured by :class:`Hyperparameters`):
+
+``per-ddpg-faithful``
+    The paper's configuration (section 3): MaxAbs-normalised state (Eq. 21), sigmoid/tanh actor
+    head giving the next ``[u, v, r]`` directly, reward ``R = -|u-u'| - |v-v'| - |r-r'|`` (Eq. 8),
+    critic target ``y = r`` (Eq. 11, no bootstrapping), PER (Eqs. 14-16, Schaul et al. 2016) with
+    the IS-weighted loss (Eq. 17), buffer 1000, batch 128, tau 0.005 (Eq. 13), OU exploration
+    (Eq. 9), Lillicrap et al.'s (2015) learning rates. Training sweeps the training data in time
+    order, episode after episode, one learning step per interaction (Fig. 3). With
+    ``per=False`` it is the paper's "improved DDPG" ablation.
+
+``per-ddpg`` (the default; our configuration, issue 3 findings 1-8)
+    Same MDP, reward and ``y = r``, PER kept, but the actor's output, the critic's action input and
+    the reward are in units of the typical one-step change ``sigma_delta`` (per DOF, RMS of
+    ``s(t+1) - s(t)`` over the training data, MaxAbs units): ``a = s + sigma_delta * f(s)``, the
+    critic sees ``(s, (a - s) / sigma_delta)``, ``R = -sum |a - s'| / sigma_delta``. The buffer
+    holds the whole history (1e6), every update draws fresh exploratory actions for the sampled
+    states and recomputes their reward (the action does not change the next state, so the reward
+    of any action on a stored transition is known), the learning rates decay by a cosine over the
+    training budget, and predictions use the (slowly averaged) target actor.
+
+``ddpg``
+    ``per-ddpg`` with uniform replay (the PER ablation in our configuration).
+
+Online use (the identifier node): ``observe(s, s_next)`` per transition, ``update(n)`` when asked,
+``predict`` once ``ready``. Online, the scaler and ``sigma_delta`` are fitted once, on the first
+``warmup`` transitions, with the MaxAbs scale widened by ``scale_margin`` and floored by
+``min_scale`` (SI), then frozen so that learned weights stay valid; pass ``scale`` and
+``sigma_delta`` as hyperparameters to fix them from prior knowledge instead.
+See docs/learner.md for the measurements behind the choices.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Dict, List, Optional, Tuple
+
+import numpy as np
+import torch
+
+from ship_ident.learning.base import Method, MethodError, register
+from ship_ident.learning.networks import Actor, Critic, NumpyActor, load_arrays, state_arrays
+from ship_ident.learning.replay import ReplayError, linear_beta, make_replay
+from ship_ident.learning.scaler import MaxAbsScaler, ScalerError
+
+STATE_DIM = 4    # [u, v, r, delta]   (Eq. 6)
+ACTION_DIM = 3   # [u', v', r']       (Eq. 7)
+FORMAT_VERSION = 1
+
+
+# ================================================================================================
+# Hyperparameters: every one in one place, with its value and its source.
+# ================================================================================================
+@dataclass
+class Hyperparameters:
+    # --- network structure: Zhu et al. 2023, section 3.3 / Fig. 2 ------------------------------
+    hidden: int = 128                    # "FC layers with 128 neurons"
+    actor_hidden_layers: int = 2         # "multiple FC layers": 2, as Lillicrap et al. 2015
+    actor_head: str = 'sigmoid_tanh'     # "the output layer employs the sigmoid and tanh functions"
+    # --- replay and updates: Zhu et al. 2023, section 3.3 ------------------------------------------
+    buffer_size: int = 1000              # "replay memory buffer size ... 1000"
+    batch_size: int = 128                # "batch update size ... 128"
+    tau: float = 0.005                   # "soft update factor ... 0.005" (Eq. 13)
+    learning_starts: int = 128           # Fig. 3: train "once the number of samples reaches a threshold" (one batch)
+    # --- optimiser: Lillicrap et al. 2015, section 7 (the paper defers to it) ---------------------
+    lr_actor: float = 1e-4               # Adam, actor learning rate 1e-4
+    lr_critic: float = 1e-3              # Adam, critic learning rate 1e-3
+    critic_weight_decay: float = 1e-2    # "For Q we included L2 weight decay of 1e-2"
+    # --- exploration: Lillicrap et al. 2015, section 7; Zhu et al. Eq. 9 -------------------------
+    exploration: str = 'ou'              # 'ou': Ornstein-Uhlenbeck (Uhlenbeck & Ornstein 1930); 'gaussian'
+    ou_theta: float = 0.15               # Lillicrap: theta = 0.15
+    noise_sigma: float = 0.2             # Lillicrap: sigma = 0.2 (OU); std of the Gaussian otherwise
+    noise_final_fraction: float = 1.0    # noise std at the end of the schedule / at the start (1: constant)
+    # --- PER, proportional variant: Schaul et al. 2016, section 4 / Table 3 ----------------------
+    per: bool = True
+    per_alpha: float = 0.6               # proportional variant: alpha = 0.6
+    per_beta0: float = 0.4               # proportional variant: beta0 = 0.4, annealed linearly to 1
+    per_eps: float = 1e-6                # "small positive constant" (value not given; 1e-6 as OpenAI baselines)
+    # --- the MDP parameterisation ------------------------------------------------------------------
+    # 'absolute': actor gives the normalised next state (the paper); 'residual': a = s + f(s);
+    # 'scaled_residual': a = s + sigma_delta * f(s), critic sees f, reward in sigma_delta units (ours)
+    parameterisation: str = 'absolute'
+    fresh_actions: bool = False          # redraw exploratory actions for sampled states at every update
+    interaction: str = 'episodes'        # offline fit: 'episodes' sweeps the data in time order (the paper); 'replay_all'
+    lr_schedule: str = 'constant'        # 'constant' (Lillicrap) or 'cosine' (Loshchilov & Hutter 2017)
+    lr_final_fraction: float = 0.0       # cosine: final lr / initial lr
+    predict_with: str = 'online'         # 'online' actor or the soft-updated 'target' actor
+    # --- budget, online warm-up, bookkeeping (ours) -------------------------------------------------
+    budget_s: float = 120.0              # default offline training budget (wall-clock seconds)
+    schedule_steps: int = 200_000        # online: horizon of the lr/beta/noise schedules, in updates
+    warmup: int = 500                    # online: transitions to fit the scaler and sigma_delta on
+    scale_margin: float = 1.5            # online: MaxAbs scale widened by this factor at warm-up
+    min_scale: Tuple[float, float, float, float] = (0.1, 0.01, 1e-3, 0.01)  # online floors (SI: m/s, m/s, rad/s, rad)
+    sigma_delta_floor: float = 1e-6      # sigma_delta floor (MaxAbs units)
+    scale: Optional[Tuple[float, float, float, float]] = None   # fixed MaxAbs scale (SI), else fitted
+    sigma_delta: Optional[Tuple[float, float, float]] = None    # fixed sigma_delta (MaxAbs units), else fitted
+    log_every_s: float = 2.0             # fit(): callback period (wall-clock)
+    num_threads: Optional[int] = 1       # torch threads while training (None: leave as the caller set it)
+
+
+FAITHFUL = Hyperparameters()
+
+OURS = dataclasses.replace(
+    FAITHFUL,
+    actor_head='linear',                 # finding 2: the squashing head limits precision
+    parameterisation='scaled_residual',  # finding 3 (and 8: the critic's input scaling is essential)
+    buffer_size=1_000_000,               # finding 1: a buffer of 1000 forgets a time-ordered stream
+    interaction='replay_all',
+    fresh_actions=True,                  # finding 4
+    exploration='gaussian',              # fresh i.i.d. actions per sampled state (no trajectory to correlate over)
+    noise_sigma=0.5,                     # in sigma_delta units; see docs/learner.md
+    noise_final_fraction=0.1,
+    lr_actor=1e-3,                       # finding 4: actor lr 1e-3
+    lr_critic=1e-3,
+    critic_weight_decay=0.0,             # an L2 penalty biases Q of a reward that must be fitted to ~1e-2
+    lr_schedule='cosine',                # finding 3
+    lr_final_fraction=0.0,
+    predict_with='target',               # finding 7; measured in docs/learner.md
+)
+
+
+# ================================================================================================
+# The agent
+# ================================================================================================
+class PerDdpg(Method):
+    """The improved (PER-)DDPG identifier; see the module docstring."""
+
+    name = 'per-ddpg'
+    defaults: Hyperparameters = OURS
+
+    # -- construction ----------------------------------------------------------------------------
+    def __init__(self, seed: int = 0, **hyperparameters):
+        super().__init__(seed=seed)
+        known = {f.name for f in dataclasses.fields(Hyperparameters)}
+        bad = sorted(set(hyperparameters) - known)
+        if bad:
+            raise MethodError(f'{self.name}: unknown hyperparameter(s) {", ".join(bad)}; '
+                              f'known: {", ".join(sorted(known))}')
+        for k in ('min_scale', 'scale', 'sigma_delta'):
+            if hyperparameters.get(k) is not None:
+                hyperparameters[k] = tuple(float(x) for x in hyperparameters[k])
+        self.hp = dataclasses.replace(self.defaults, **hyperparameters)
+        self._check_hp()
+        hp = self.hp
+        self.rng = np.random.default_rng(self.seed)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.actor = Actor(STATE_DIM, ACTION_DIM, hp.hidden, hp.actor_hidden_layers, hp.actor_head)
+            self.critic = Critic(STATE_DIM, ACTION_DIM, hp.hidden)
+        self.target_actor = Actor(STATE_DIM, ACTION_DIM, hp.hidden, hp.actor_hidden_layers, hp.actor_head)
+        self.target_critic = Critic(STATE_DIM, ACTION_DIM, hp.hidden)
+        self.target_actor.load_state_dict(self.actor.state_dict())
+        self.target_critic.load_state_dict(self.critic.state_dict())
+        for p in list(self.target_actor.parameters()) + list(self.target_critic.parameters()):
+            p.requires_grad_(False)
+        self.opt_actor = torch.optim.Adam(self.actor.parameters(), lr=hp.lr_actor)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=hp.lr_critic,
+                                           weight_decay=hp.critic_weight_decay)
+        self._online_params = list(self.actor.parameters()) + list(self.critic.parameters())
+        self._target_params = list(self.target_actor.parameters()) + list(self.target_critic.parameters())
+        self._actor_params = list(self.actor.parameters())
+        self.sigma_delta: Optional[np.ndarray] = None
+        self.steps = 0
+        self.n_observed = 0
+        self.buffer = None
+        self._pending: List[Tuple[np.ndarray, np.ndarray]] = []   # online, before warm-up
+        self._ou = np.zeros(ACTION_DIM)
+        self._np_actor: Optional[NumpyActor] = None
+        self._fraction = 0.0        # schedule position in [0, 1]
+        self._out_scale = None
+        if hp.scale is not None:
+            self.scaler = MaxAbsScaler(np.asarray(hp.scale, dtype=float))
+        if hp.sigma_delta is not None:
+            self.sigma_delta = np.asarray(hp.sigma_delta, dtype=float)
+
+    def _check_hp(self):
+        hp = self.hp
+        choices = {'actor_head': ('sigmoid_tanh', 'linear'), 'exploration': ('ou', 'gaussian'),
+                   'parameterisation': ('absolute', 'residual', 'scaled_residual'),
+                   'interaction': ('episodes', 'replay_all'), 'lr_schedule': ('constant', 'cosine'),
+                   'predict_with': ('online', 'target')}
+        for k, ok in choices.items():
+            if getattr(hp, k) not in ok:
+                raise MethodError(f'{self.name}: {k} must be one of {", ".join(ok)}, got {getattr(hp, k)!r}')
+        positive = ('hidden', 'actor_hidden_layers', 'buffer_size', 'batch_size', 'lr_actor', 'lr_critic',
+                    'budget_s', 'schedule_steps', 'warmup', 'scale_margin', 'sigma_delta_floor', 'log_every_s')
+        for k in positive:
+            v = getattr(hp, k)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+                raise MethodError(f'{self.name}: {k} must be a positive number, got {v!r}')
+        if not (0.0 < hp.tau <= 1.0):
+            raise MethodError(f'{self.name}: tau must be in (0, 1], got {hp.tau!r}')
+        for k in ('noise_sigma', 'critic_weight_decay', 'lr_final_fraction', 'noise_final_fraction', 'ou_theta'):
+            if not (math.isfinite(getattr(hp, k)) and getattr(hp, k) >= 0):
+                raise MethodError(f'{self.name}: {k} must be >= 0, got {getattr(hp, k)!r}')
+        if hp.parameterisation == 'absolute' and hp.actor_head != 'sigmoid_tanh':
+            pass  # allowed (an ablation), if unusual
+        if hp.parameterisation != 'absolute' and hp.actor_head == 'sigmoid_tanh':
+            raise MethodError(f'{self.name}: a residual parameterisation needs actor_head="linear"')
+        if len(hp.min_scale) != STATE_DIM or min(hp.min_scale) <= 0:
+            raise MethodError(f'{self.name}: min_scale must be {STATE_DIM} positive numbers (SI)')
+        if hp.scale is not None and (len(hp.scale) != STATE_DIM or min(hp.scale) <= 0):
+            raise MethodError(f'{self.name}: scale must be {STATE_DIM} positive numbers (SI)')
+        if hp.sigma_delta is not None and (len(hp.sigma_delta) != ACTION_DIM or min(hp.sigma_delta) <= 0):
+            raise MethodError(f'{self.name}: sigma_delta must be {ACTION_DIM} positive numbers')
+        if hp.num_threads is not None and (not isinstance(hp.num_threads, int) or hp.num_threads < 1):
+            raise MethodError(f'{self.name}: num_threads must be a positive integer or None')
+
+    # -- the MDP in code units ---------------------------------------------------------------------
+    # The "code" c is what the actor outputs and the critic sees as the action; the target code
+    # g(s, s') is the code of the perfect action, so the reward (Eq. 8) is R = -sum |c - g|:
+    #   absolute:        c = a (normalised next state),   g = s'
+    #   residual:        c = a - s,                        g = s' - s
+    #   scaled_residual: c = (a - s) / sigma_delta,        g = (s' - s) / sigma_delta
+    def _target_code(self, s_n: np.ndarray, sn_n: np.ndarray) -> np.ndarray:
+        p = self.hp.parameterisation
+        if p == 'absolute':
+            return sn_n[..., :ACTION_DIM]
+        d = sn_n[..., :ACTION_DIM] - s_n[..., :ACTION_DIM]
+        return d / self.sigma_delta if p == 'scaled_residual' else d
+
+    def _decode(self, s_n: np.ndarray, c: np.ndarray) -> np.ndarray:
+        p = self.hp.parameterisation
+        if p == 'absolute':
+            return c
+        if p == 'scaled_residual':
+            return s_n[..., :ACTION_DIM] + self.sigma_delta * c
+        return s_n[..., :ACTION_DIM] + c
+
+    @staticmethod
+    def reward(code: np.ndarray, target_code: np.ndarray) -> np.ndarray:
+        """Eq. 8 in code units: R = -sum_i |c_i - g_i| (<= 0, 0 for the perfect prediction)."""
+        return -np.sum(np.abs(np.asarray(code) - np.asarray(target_code)), axis=-1)
+
+    # -- scaler and sigma_delta ----------------------------------------------------------------------
+    def _check_pairs(self, S, S_next) -> Tuple[np.ndarray, np.ndarray]:
+        S = np.asarray(S, dtype=float)
+        S_next = np.asarray(S_next, dtype=float)
+        if S.ndim != 2 or S.shape[1] != STATE_DIM or S_next.ndim != 2 or S_next.shape[1] < ACTION_DIM \
+                or S_next.shape[0] != S.shape[0]:
+            raise MethodError(f'{self.name}: transitions must be (M, 4) -> (M, 4) arrays, '
+                              f'got {S.shape} -> {S_next.shape}')
+        if S.shape[0] == 0:
+            raise MethodError(f'{self.name}: no transitions to learn from')
+        if not (np.all(np.isfinite(S)) and np.all(np.isfinite(S_next[:, :ACTION_DIM]))):
+            raise MethodError(f'{self.name}: transitions hold NaN or infinite values')
+        return S, S_next
+
+    def _fit_normalisation(self, S, S_next, online: bool) -> None:
+        hp = self.hp
+        if hp.scale is None:
+            try:
+                self.scaler = MaxAbsScaler().fit(S)
+            except ScalerError as exc:
+                raise MethodError(f'{self.name}: {exc}') from None
+            if online:
+                self.scaler.scale = np.maximum(self.scaler.scale * hp.scale_margin, np.asarray(hp.min_scale))
+        if hp.sigma_delta is None:
+            d = self.scaler.transform(S_next[:, :ACTION_DIM]) - self.scaler.transform(S[:, :ACTION_DIM])
+            self.sigma_delta = np.maximum(np.sqrt(np.mean(d ** 2, axis=0)), hp.sigma_delta_floor)
+        self._out_scale = self.scaler.scale[:ACTION_DIM].copy()
+
+    def _make_buffer(self) -> None:
+        hp = self.hp
+        try:
+            self.buffer = make_replay(hp.per, hp.buffer_size, {'s': STATE_DIM, 'g': ACTION_DIM, 'a': ACTION_DIM, 'r': 1},
+                                      alpha=hp.per_alpha, beta0=hp.per_beta0, eps=hp.per_eps)
+        except ReplayError as exc:
+            raise MethodError(f'{self.name}: {exc}') from None
+
+    # -- exploration ---------------------------------------------------------------------------------
+    def _noise_std(self) -> float:
+        hp = self.hp
+        f = self._fraction
+        return hp.noise_sigma * (1.0 + (hp.noise_final_fraction - 1.0) * f)
+
+    def _ou_step(self) -> np.ndarray:
+        """One step of the OU process (dt = 1 per interaction): x += theta (0 - x) + sigma N(0, 1)."""
+        hp = self.hp
+        self._ou = self._ou - hp.ou_theta * self._ou + self._noise_std() * self.rng.standard_normal(ACTION_DIM)
+        return self._ou
+
+    def _act(self, s_n: np.ndarray) -> np.ndarray:
+        """Exploratory action code for one normalised state (Eq. 9: a = mu(s) + N)."""
+        with torch.no_grad():
+            c = self.actor(torch.as_tensor(s_n, dtype=torch.float32)).numpy().astype(float)
+        if self.hp.exploration == 'ou':
+            return c + self._ou_step()
+        return c + self._noise_std() * self.rng.standard_normal(ACTION_DIM)
+
+    def _store(self, s_n: np.ndarray, g: np.ndarray) -> None:
+        """One interaction (Fig. 3): act, receive the reward, store (s, a, r, s')."""
+        if self.hp.fresh_actions:
+            a = np.zeros(ACTION_DIM)      # redrawn at every update; not used
+            r = np.zeros(1)
+        else:
+            a = self._act(s_n)
+            r = np.atleast_1d(self.reward(a, g))
+        self.buffer.add(s=s_n, g=g, a=a, r=r)
+        return r
+
+    # -- one learning step -------------------------------------------------------------------------
+    def _lr_factor(self) -> float:
+        hp = self.hp
+        if hp.lr_schedule == 'constant':
+            return 1.0
+        return hp.lr_final_fraction + (1.0 - hp.lr_final_fraction) * 0.5 * (1.0 + math.cos(math.pi * self._fraction))
+
+    def _learn(self) -> Tuple[float, float]:
+        """One update of critic, actor and targets; returns (critic loss, mean batch reward)."""
+        hp = self.hp
+        buf = self.buffer
+        buf.beta = linear_beta(self._fraction, hp.per_beta0)
+        idx, w = buf.sample(hp.batch_size, self.rng)
+        s = torch.from_numpy(buf.data['s'][idx].astype(np.float32))
+        g = buf.data['g'][idx]
+        c_pi = self.actor(s)                                   # mu(s), with grad for the actor step
+        if hp.fresh_actions:
+            noise = self._noise_std() * self.rng.standard_normal((idx.size, ACTION_DIM))
+            a = c_pi.detach().numpy().astype(float) + noise
+            r = self.reward(a, g)
+        else:
+            a = buf.data['a'][idx]
+            r = buf.data['r'][idx, 0]
+        a_t = torch.from_numpy(a.astype(np.float32))
+        y = torch.from_numpy(r.astype(np.float32))              # Eq. 11: y = r, no bootstrapping
+        w_t = torch.from_numpy(w.astype(np.float32))
+        f = self._lr_factor()
+        for grp in self.opt_critic.param_groups:
+            grp['lr'] = hp.lr_critic * f
+        for grp in self.opt_actor.param_groups:
+            grp['lr'] = hp.lr_actor * f
+        # critic: IS-weighted MSE (Eq. 17)
+        q = self.critic(s, a_t)
+        td = y - q                                              # Eq. 14 with y = r
+        loss = torch.mean(w_t * td * td)
+        self.opt_critic.zero_grad(set_to_none=True)
+        loss.backward()
+        self.opt_critic.step()
+        buf.update_priorities(idx, td.detach().numpy())         # Eq. 15-b
+        # actor: deterministic policy gradient (Eq. 12) through the updated critic
+        actor_loss = -self.critic(s, c_pi).mean()
+        grads = torch.autograd.grad(actor_loss, self._actor_params)
+        for p, gr in zip(self._actor_params, grads):
+            p.grad = gr
+        self.opt_actor.step()
+        # soft target updates (Eq. 13): w' <- tau w + (1 - tau) w'
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target_params, self._online_params, hp.tau)
+        self.steps += 1
+        self._np_actor = None
+        return float(loss.detach()), float(np.mean(r))
+
+    def _threads(self):
+        n = self.hp.num_threads
+        if n is None:
+            return None
+        old = torch.get_num_threads()
+        if old != n:
+            torch.set_num_threads(n)
+        return old
+
+    def _restore_threads(self, old):
+        if old is not None and old != torch.get_num_threads():
+            torch.set_num_threads(old)
+
+    # -- online API --------------------------------------------------------------------------------
+    def observe(self, s: np.ndarray, s_next: np.ndarray) -> None:
+        s = np.asarray(s, dtype=float).reshape(-1)
+        s_next = np.asarray(s_next, dtype=float).reshape(-1)
+        if s.size != STATE_DIM or s_next.size < ACTION_DIM:
+            raise MethodError(f'{self.name}: observe() takes a state of 4 and a next state of >= 3 values, '
+                              f'got {s.size} and {s_next.size}')
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(s_next[:ACTION_DIM]))):
+            raise MethodError(f'{self.name}: observe() got NaN or infinite values')
+        self.n_observed += 1
+        if self.buffer is None:
+            if self.scaler.fitted and self.sigma_delta is not None:
+                self._out_scale = self.scaler.scale[:ACTION_DIM].copy()
+                self._make_buffer()
+            else:
+                self._pending.append((s, s_next[:ACTION_DIM]))
+                if len(self._pending) < self.hp.warmup:
+                    return
+                S = np.array([p[0] for p in self._pending])
+                Sn = np.array([p[1] for p in self._pending])
+                self._pending = []
+                self._fit_normalisation(S, Sn, online=True)
+                self._make_buffer()
+                sn = self.scaler.transform(S)
+                gn = self._target_code(sn, self.scaler.transform(Sn))
+                for i in range(S.shape[0]):
+                    self._store(sn[i], gn[i])
+                return
+        s_n = s / self.scaler.scale
+        g = self._target_code(s_n, s_next[:ACTION_DIM] / self._out_scale)
+        self._store(s_n, g)
+
+    def update(self, n_steps: int = 1) -> dict:
+        n_steps = int(n_steps)
+        stats = {'steps': self.steps, 'updated': 0}
+        if self.buffer is None or len(self.buffer) < max(1, min(self.hp.learning_starts, self.hp.buffer_size)):
+            return stats
+        old = self._threads()
+        try:
+            losses, rewards = [], []
+            for _ in range(n_steps):
+                self._fraction = min(1.0, self.steps / self.hp.schedule_steps)
+                loss, rew = self._learn()
+                losses.append(loss)
+                rewards.append(rew)
+        finally:
+            self._restore_threads(old)
+        stats.update(steps=self.steps, updated=n_steps, critic_loss=float(np.mean(losses)) if losses else None,
+                     mean_reward=float(np.mean(rewards)) if rewards else None,
+                     lr_actor=self.hp.lr_actor * self._lr_factor(), lr_critic=self.hp.lr_critic * self._lr_factor(),
+                     beta=self.buffer.beta)
+        return stats
+
+    @property
+    def ready(self) -> bool:
+        return self.scaler.fitted and self.sigma_delta is not None and self.steps > 0
+
+    # -- offline API -------------------------------------------------------------------------------
+    def fit(self, S: np.ndarray, S_next: np.ndarray, budget_s: Optional[float] = None,
+            callback: Optional[Callable[[dict], None]] = None, val: Optional[Tuple[np.ndarray, np.ndarray]] = None,
+            n_steps: Optional[int] = None) -> dict:
+        """Train on transitions for ``budget_s`` seconds or ``n_steps`` updates (whichever ends first).
+
+        Without either, the ``budget_s`` hyperparameter applies. ``val = (S_val, S_next_val)`` is only
+        evaluated (RMSE in training-MaxAbs units, logged), never trained on. The learning-rate, beta
+        and noise schedules run over the budget: by elapsed time, or by steps when ``n_steps`` is given.
+        """
+        hp = self.hp
+        S, S_next = self._check_pairs(S, S_next)
+        if val is not None:
+            S_val, Sn_val = self._check_pairs(*val)
+        if budget_s is None and n_steps is None:
+            budget_s = hp.budget_s
+        if budget_s is not None and not (budget_s > 0 and math.isfinite(budget_s)):
+            raise MethodError(f'{self.name}: budget_s must be a positive number of seconds, got {budget_s!r}')
+        if n_steps is not None and int(n_steps) < 1:
+            raise MethodError(f'{self.name}: n_steps must be >= 1, got {n_steps!r}')
+        old = self._threads()
+        t0 = time.perf_counter()
+        try:
+            self._fit_normalisation(S, S_next, online=False)
+            self._make_buffer()
+            s_n = self.scaler.transform(S)
+            g_all = self._target_code(s_n, self.scaler.transform(S_next[:, :ACTION_DIM]))
+            log: List[dict] = []
+            acc = {'loss': [], 'reward': []}
+            state = {'last_log': -1e9, 'episode': 0, 'episode_reward': None}
+
+            def fraction():
+                f = 0.0
+                if budget_s is not None:
+                    f = max(f, (time.perf_counter() - t0) / budget_s)
+                if n_steps is not None:
+                    f = max(f, self.steps / int(n_steps))
+                return min(f, 1.0)
+
+            def done():
+                if n_steps is not None and self.steps >= int(n_steps):
+                    return True
+                return budget_s is not None and time.perf_counter() - t0 >= budget_s
+
+            def maybe_log(force=False):
+                now = time.perf_counter() - t0
+                if not force and now - state['last_log'] < hp.log_every_s:
+                    return
+                state['last_log'] = now
+                entry = {'step': self.steps, 'wall_s': now, 'episode': state['episode'],
+                         'critic_loss': float(np.mean(acc['loss'])) if acc['loss'] else None,
+                         'mean_reward': float(np.mean(acc['reward'])) if acc['reward'] else None,
+                         'lr_actor': hp.lr_actor * self._lr_factor(), 'lr_critic': hp.lr_critic * self._lr_factor(),
+                         'beta': self.buffer.beta, 'noise_std': self._noise_std()}
+                # the paper's cumulative reward (Fig. 5a): Eq. 8 in MaxAbs units summed over the
+                # training transitions, for the deterministic policy
+                pred = self._predict_normalised(s_n)
+                entry['train_cumulative_reward'] = float(-np.sum(np.abs(pred - self.scaler.transform(S_next[:, :ACTION_DIM]))))
+                if state['episode_reward'] is not None:
+                    entry['episode_reward'] = state['episode_reward']
+                if val is not None:
+                    pv = self._predict_normalised(S_val / self.scaler.scale)
+                    err = pv - Sn_val[:, :ACTION_DIM] / self._out_scale
+                    rm = np.sqrt(np.mean(err ** 2, axis=0))
+                    entry.update(val_rmse=float(rm.mean()), val_rmse_u=float(rm[0]), val_rmse_v=float(rm[1]),
+                                 val_rmse_r=float(rm[2]))
+                acc['loss'].clear()
+                acc['reward'].clear()
+                log.append(entry)
+                if callback is not None:
+                    callback(dict(entry))
+
+            maybe_log(force=True)
+            if hp.interaction == 'replay_all':
+                self.buffer.add(s=s_n, g=g_all, a=np.zeros_like(g_all), r=np.zeros((g_all.shape[0], 1)))
+                if not hp.fresh_actions:
+                    # stored actions of the initial policy with exploration noise, as an interaction would give
+                    for i in range(S.shape[0]):
+                        a = self._act(s_n[i])
+                        self.buffer.data['a'][i % self.buffer.capacity] = a
+                        self.buffer.data['r'][i % self.buffer.capacity, 0] = self.reward(a, g_all[i])
+                while not done():
+                    self._fraction = fraction()
+                    loss, rew = self._learn()
+                    acc['loss'].append(loss)
+                    acc['reward'].append(rew)
+                    maybe_log()
+            else:   # 'episodes': sweep the data in time order, one update per interaction (Fig. 3)
+                finished = False
+                while not finished:
+                    self._ou[:] = 0.0
+                    ep_r = 0.0
+                    for i in range(S.shape[0]):
+                        self._fraction = fraction()
+                        ep_r += float(self._store(s_n[i], g_all[i])[0])
+                        if len(self.buffer) >= min(hp.learning_starts, hp.buffer_size):
+                            loss, rew = self._learn()
+                            acc['loss'].append(loss)
+                            acc['reward'].append(rew)
+                        if done():
+                            finished = True
+                            break
+                        maybe_log()
+                    state['episode'] += 1
+                    if not finished:
+                        state['episode_reward'] = ep_r
+            maybe_log(force=True)
+        finally:
+            self._restore_threads(old)
+        t_time = time.perf_counter() - t0
+        return {'method': self.name, 't_time_s': t_time, 'steps': self.steps, 'log': log,
+                'sigma_delta': [float(x) for x in self.sigma_delta], 'scaler': self.scaler.to_dict()}
+
+    # -- prediction --------------------------------------------------------------------------------
+    def _predictor(self) -> NumpyActor:
+        if self._np_actor is None:
+            self._np_actor = NumpyActor(self.target_actor if self.hp.predict_with == 'target' else self.actor)
+        return self._np_actor
+
+    def _predict_normalised(self, s_n: np.ndarray) -> np.ndarray:
+        return self._decode(s_n, self._predictor()(s_n))
+
+    def predict(self, s: np.ndarray) -> np.ndarray:
+        if self._out_scale is None or self.sigma_delta is None:
+            raise MethodError(f'{self.name}: predict() before the model was fitted or warmed up')
+        s = np.asarray(s, dtype=float)
+        if s.shape[-1:] != (STATE_DIM,) or s.ndim > 2:
+            raise MethodError(f'{self.name}: predict() takes a state (4,) or a batch (N, 4), got shape {s.shape}')
+        s_n = s / self.scaler.scale
+        return self._predict_normalised(s_n) * self._out_scale
+
+    # -- persistence -------------------------------------------------------------------------------
+    def get_state(self) -> Tuple[dict, Dict[str, np.ndarray]]:
+        if not self.scaler.fitted or self.sigma_delta is None:
+            raise MethodError(f'{self.name}: nothing to save before the model was fitted or warmed up')
+        hp = dataclasses.asdict(self.hp)
+        for k in ('min_scale', 'scale', 'sigma_delta'):
+            if hp[k] is not None:
+                hp[k] = [float(x) for x in hp[k]]
+        config = {'method': self.name, 'format_version': FORMAT_VERSION, 'seed': self.seed,
+                  'hyperparameters': hp, 'scaler': self.scaler.to_dict(),
+                  'sigma_delta': [float(x) for x in self.sigma_delta], 'steps': int(self.steps),
+                  'n_observed': int(self.n_observed),
+                  'input_names': ['u', 'v', 'r', 'delta'], 'output_names': ['u', 'v', 'r']}
+        tensors = {}
+        tensors.update(state_arrays(self.actor, 'actor'))
+        tensors.update(state_arrays(self.target_actor, 'target_actor'))
+        tensors.update(state_arrays(self.critic, 'critic'))
+        tensors.update(state_arrays(self.target_critic, 'target_critic'))
+        return config, tensors
+
+    @classmethod
+    def from_state(cls, config: dict, tensors: Dict[str, np.ndarray]) -> 'PerDdpg':
+        if not isinstance(config, dict):
+            raise MethodError(f'{cls.name}: model config must be a JSON object')
+        if config.get('method') != cls.name:
+            raise MethodError(f'model was saved by method {config.get("method")!r}, not {cls.name!r}')
+        if config.get('format_version') != FORMAT_VERSION:
+            raise MethodError(f'{cls.name}: model format version {config.get("format_version")!r} is not '
+                              f'{FORMAT_VERSION}, the one this version reads')
+        hp = config.get('hyperparameters')
+        if not isinstance(hp, dict):
+            raise MethodError(f'{cls.name}: model config lacks its hyperparameters')
+        try:
+            obj = cls(seed=int(config.get('seed', 0)), **hp)
+        except TypeError as exc:
+            raise MethodError(f'{cls.name}: bad hyperparameters in model config: {exc}') from None
+        try:
+            obj.scaler = MaxAbsScaler.from_dict(config.get('scaler'))
+        except ScalerError as exc:
+            raise MethodError(f'{cls.name}: {exc}') from None
+        if not obj.scaler.fitted or obj.scaler.scale.shape != (STATE_DIM,):
+            raise MethodError(f'{cls.name}: model config has no fitted 4-column scaler')
+        sd = np.asarray(config.get('sigma_delta', []), dtype=float)
+        if sd.shape != (ACTION_DIM,) or not np.all(np.isfinite(sd)) or np.any(sd <= 0):
+            raise MethodError(f'{cls.name}: model config sigma_delta must be 3 positive numbers, got '
+                              f'{config.get("sigma_delta")!r:.80}')
+        obj.sigma_delta = sd
+        obj._out_scale = obj.scaler.scale[:ACTION_DIM].copy()
+        problems = []
+        for mod, prefix in ((obj.actor, 'actor'), (obj.target_actor, 'target_actor'),
+                            (obj.critic, 'critic'), (obj.target_critic, 'target_critic')):
+            problems += load_arrays(mod, prefix, tensors)
+        expected = {k for m, p in ((obj.actor, 'actor'), (obj.target_actor, 'target_actor'),
+                                   (obj.critic, 'critic'), (obj.target_critic, 'target_critic'))
+                    for k in (f'{p}.{n}' for n in m.state_dict())}
+        extra = sorted(set(tensors) - expected)
+        if extra:
+            problems.append(f'unexpected tensor(s) {", ".join(extra[:5])}')
+        if problems:
+            raise MethodError(f'{cls.name}: model tensors do not match the network: ' + '; '.join(problems[:5]))
+        obj.steps = int(config.get('steps', 0))
+        obj.n_observed = int(config.get('n_observed', 0))
+        obj._fraction = min(1.0, obj.steps / obj.hp.schedule_steps)
+        return obj
+
+
+@register
+class PerDdpgOurs(PerDdpg):
+    """``per-ddpg``: our configuration (the default method)."""
+    name = 'per-ddpg'
+    defaults = OURS
+
+
+@register
+class PerDdpgFaithful(PerDdpg):
+    """``per-ddpg-faithful``: the paper's configuration; ``per=False`` gives its improved DDPG."""
+    name = 'per-ddpg-faithful'
+    defaults = FAITHFUL
+
+
+@register
+class Ddpg(PerDdpg):
+    """``ddpg``: our configuration with uniform replay (the PER ablation)."""
+    name = 'ddpg'
+    defaults = dataclasses.replace(OURS, per=False)

@@ -1,0 +1,135 @@
+"""Actor and critic networks of the improved PER-DDPG (Zhu et al. 2023, section 3.3 and Fig. 2).
+
+Actor ``mu(s)``: 4 inputs ``[u, v, r, delta]`` -> ``n_hidden`` fully connected layers of 128 units
+with ReLU -> 3 outputs. The paper says "the hidden layer consists of multiple FC layers with 128
+neurons"; we use two hidden layers (``ACTOR_HIDDEN_LAYERS``), the depth of Lillicrap et al.'s (2015)
+low-dimensional DDPG networks, which the paper defers to for unstated details.
+
+Output heads:
+
+* ``'sigmoid_tanh'`` (the paper's: "the output layer employs the sigmoid and tanh functions"):
+  sigmoid on u' and tanh on v', r'. In MaxAbs units (Eq. 21) the surge speed of a ship under way is
+  positive, u/|u|max in (0, 1], the range of a sigmoid; sway and yaw rate change sign and lie in
+  [-1, 1], the range of tanh. That is the only assignment that covers the data.
+* ``'linear'``: no squashing, for the residual parameterisations (the agent forms
+  ``a = s + f(s)`` or ``a = s + sigma_delta * f(s)`` around it).
+
+Critic ``Q(s, a)``: 7 inputs. The state passes two FC layers (4 -> 128 -> 128), the action one
+(3 -> 128); the two features are concatenated (256) and pass two FC layers (256 -> 128 -> 1): five
+FC layers, as the paper's "state and action information are separately processed by two FC layers
+and one FC layer ... then concatenated ... passed through two FC layers to produce the final Q".
+
+Initialisation: PyTorch's default for hidden layers, the last layer of both networks uniform in
+``[-3e-3, 3e-3]`` (Lillicrap et al. 2015, section 7, "to ensure the initial outputs ... were near
+zero").
+
+:class:`NumpyActor` is a float64 NumPy copy of an actor for single-state prediction, about 5-10 us
+per call (a torch forward costs ~30-60 us of dispatch overhead); see ``benchmarks/learner_speed.py``.
+"""
+from __future__ import annotations
+
+from typing import Dict, List
+
+import numpy as np
+import torch
+from torch import nn
+
+HIDDEN = 128                 # Zhu et al. 2023, section 3.3: FC layers of 128 neurons
+ACTOR_HIDDEN_LAYERS = 2      # "multiple FC layers"; 2 as Lillicrap et al. 2015
+FINAL_INIT = 3e-3            # Lillicrap et al. 2015, section 7
+HEADS = ('sigmoid_tanh', 'linear')
+
+
+def _final_init(layer: nn.Linear) -> None:
+    nn.init.uniform_(layer.weight, -FINAL_INIT, FINAL_INIT)
+    nn.init.uniform_(layer.bias, -FINAL_INIT, FINAL_INIT)
+
+
+class Actor(nn.Module):
+    def __init__(self, n_in: int = 4, n_out: int = 3, hidden: int = HIDDEN,
+                 n_hidden: int = ACTOR_HIDDEN_LAYERS, head: str = 'sigmoid_tanh'):
+        super().__init__()
+        if head not in HEADS:
+            raise ValueError(f'unknown actor head {head!r}; choose one of {HEADS}')
+        self.head = head
+        layers: List[nn.Module] = []
+        w = n_in
+        for _ in range(n_hidden):
+            layers += [nn.Linear(w, hidden), nn.ReLU()]
+            w = hidden
+        self.body = nn.Sequential(*layers)
+        self.out = nn.Linear(w, n_out)
+        _final_init(self.out)
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        z = self.out(self.body(s))
+        if self.head == 'sigmoid_tanh':
+            return torch.cat([torch.sigmoid(z[..., :1]), torch.tanh(z[..., 1:])], dim=-1)
+        return z
+
+
+class Critic(nn.Module):
+    def __init__(self, n_state: int = 4, n_action: int = 3, hidden: int = HIDDEN):
+        super().__init__()
+        self.state_branch = nn.Sequential(nn.Linear(n_state, hidden), nn.ReLU(),
+                                          nn.Linear(hidden, hidden), nn.ReLU())
+        self.action_branch = nn.Sequential(nn.Linear(n_action, hidden), nn.ReLU())
+        self.joint = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.ReLU())
+        self.out = nn.Linear(hidden, 1)
+        _final_init(self.out)
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        h = torch.cat([self.state_branch(s), self.action_branch(a)], dim=-1)
+        return self.out(self.joint(h)).squeeze(-1)
+
+
+def state_arrays(module: nn.Module, prefix: str) -> Dict[str, np.ndarray]:
+    """The module's parameters as float32 numpy arrays named ``prefix.<param>``."""
+    return {f'{prefix}.{k}': v.detach().cpu().numpy().astype(np.float32).copy()
+            for k, v in module.state_dict().items()}
+
+
+def load_arrays(module: nn.Module, prefix: str, tensors: Dict[str, np.ndarray]) -> List[str]:
+    """Load ``prefix.<param>`` arrays into ``module``; returns a list of problems (empty when fine)."""
+    problems = []
+    sd = module.state_dict()
+    new = {}
+    for k, v in sd.items():
+        name = f'{prefix}.{k}'
+        if name not in tensors:
+            problems.append(f'missing tensor {name!r}')
+            continue
+        arr = np.asarray(tensors[name])
+        if tuple(arr.shape) != tuple(v.shape):
+            problems.append(f'tensor {name!r} has shape {tuple(arr.shape)}, expected {tuple(v.shape)}')
+            continue
+        if not np.all(np.isfinite(arr)):
+            problems.append(f'tensor {name!r} holds NaN or infinite values')
+            continue
+        new[k] = torch.as_tensor(arr, dtype=v.dtype)
+    if not problems:
+        module.load_state_dict(new)
+    return problems
+
+
+class NumpyActor:
+    """A float64 NumPy copy of an :class:`Actor`'s forward pass (cheap single-state prediction)."""
+
+    def __init__(self, actor: Actor):
+        self.head = actor.head
+        lin = [m for m in actor.body if isinstance(m, nn.Linear)] + [actor.out]
+        self.W = [m.weight.detach().cpu().numpy().astype(np.float64).T.copy() for m in lin]
+        self.b = [m.bias.detach().cpu().numpy().astype(np.float64).copy() for m in lin]
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        h = x
+        n = len(self.W) - 1
+        for i in range(n):
+            h = h @ self.W[i]
+            h += self.b[i]
+            np.maximum(h, 0.0, out=h)
+        z = h @ self.W[n] + self.b[n]
+        if self.head == 'sigmoid_tanh':
+            z[..., :1] = 1.0 / (1.0 + np.exp(-z[..., :1]))
+            z[..., 1:] = np.tanh(z[..., 1:])
+        return z
