@@ -1,1 +1,264 @@
-"""(being written)"""
+"""Recursive least squares with a forgetting factor on cubic polynomial features (method ``rls``).
+
+The classical online identifier a ship engineer tries first: the one-step increment
+``s(t+1)[:3] - s(t)[:3]`` of the normalised ``[u, v, r]`` is modelled as a linear combination of all
+monomials of the normalised ``[u, v, r, delta]`` up to degree 3 (35 features: the same set as the
+``poly3`` baseline, i.e. the regression form of an Abkowitz-type third-order Taylor expansion,
+Abkowitz 1964; Fossen 2011, section 7.2), and the coefficients are estimated recursively.
+
+Recursion (exponentially weighted RLS; Ljung 1999, section 11.2, Eqs. 11.63–11.65; Åström &
+Wittenmark, *Adaptive Control*, 2nd ed., section 2.2)::
+
+    k  = P phi / (lambda + phi' P phi)
+    Theta <- Theta + k (y - Theta' phi)'
+    P  <- (P - k phi' P) / lambda
+
+with forgetting factor ``lambda`` (memory of about 1 / (1 - lambda) samples) and ``P0 = p0 * I``.
+Covariance wind-up (Åström & Wittenmark, section 11.2): when the data stop exciting some directions
+(a long straight run), dividing by lambda makes P grow without bound; here forgetting is suspended
+while trace(P) exceeds ``max_trace`` (a bounded-trace safeguard).
+
+Scaling: the MaxAbs scale of each input column is kept current (it grows, with a headroom factor,
+when a larger value arrives). Because the model is linear in the features and each monomial scales
+by the product of its columns' scales, a change of scale is applied *exactly* to Theta and P
+(Theta_i <- Theta_i * c_i(s') / c_i(s) per output scale ratio, P <- D P D), so what was learned
+stays valid: the estimate is the one the same recursion would give in SI units, computed in
+well-conditioned normalised units.
+"""
+from __future__ import annotations
+
+import itertools
+import time
+from typing import Callable, Dict, Optional, Tuple
+
+import numpy as np
+
+from ship_ident.learning.base import Method, MethodError, register
+from ship_ident.learning.scaler import MaxAbsScaler
+
+N_IN = 4
+N_OUT = 3
+
+# Hyperparameters: value and source.
+DEFAULTS = {
+    # lambda: 0.9995 = memory of ~2000 samples (200 s at 10 Hz), long enough to span a full
+    # 20/20 zigzag period of the Mariner (~150 s, Fossen 2011 Fig. 13.13) so no maneuver is forgotten.
+    'forgetting': 0.9995,
+    # P0 = p0 * I: a weak prior in normalised units (Ljung 1999, section 11.2: "large" P0).
+    'p0': 1.0e4,
+    # bounded-trace anti-wind-up: no forgetting while trace(P) > max_trace (= m * p0, the prior's trace).
+    'max_trace': 35 * 1.0e4,
+    # headroom of the MaxAbs scale when it grows, so that it is rescaled rarely.
+    'headroom': 1.25,
+    # transitions seen before predict() gives the model's prediction (2 per coefficient).
+    'min_samples': 70,
+}
+
+
+def poly_index(n_vars: int = N_IN, degree: int = 3):
+    """Index tuples of all monomials of ``n_vars`` variables up to ``degree`` (constant first)."""
+    out = [()]
+    for d in range(1, degree + 1):
+        out.extend(itertools.combinations_with_replacement(range(n_vars), d))
+    return out
+
+
+_MONOMIALS = poly_index()
+N_FEATURES = len(_MONOMIALS)   # 35
+# exponent matrix (m, 4)
+_EXP = np.zeros((N_FEATURES, N_IN), dtype=float)
+for _i, _mono in enumerate(_MONOMIALS):
+    for _j in _mono:
+        _EXP[_i, _j] += 1
+_I2 = np.array([m for m in _MONOMIALS if len(m) == 2])
+_I3 = np.array([m for m in _MONOMIALS if len(m) == 3])
+
+
+def poly3_features(x: np.ndarray) -> np.ndarray:
+    """Monomials up to degree 3 of ``x`` (..., 4) -> (..., 35): 1, x_i, x_i x_j, x_i x_j x_k (i<=j<=k)."""
+    x = np.asarray(x, dtype=float)
+    one = np.ones(x.shape[:-1] + (1,))
+    q = x[..., _I2[:, 0]] * x[..., _I2[:, 1]]
+    c = x[..., _I3[:, 0]] * x[..., _I3[:, 1]] * x[..., _I3[:, 2]]
+    return np.concatenate([one, x, q, c], axis=-1)
+
+
+def _feature_scale(scale: np.ndarray) -> np.ndarray:
+    """c_i(s) = prod_j s_j^e_ij: phi_i(x / s) = phi_i(x) / c_i(s)."""
+    return np.prod(np.asarray(scale, dtype=float)[None, :] ** _EXP, axis=1)
+
+
+@register
+class RLS(Method):
+    """Recursive least squares (forgetting factor) on cubic features, increment form."""
+
+    name = 'rls'
+
+    def __init__(self, seed: int = 0, forgetting: float = DEFAULTS['forgetting'], p0: float = DEFAULTS['p0'],
+                 max_trace: float = DEFAULTS['max_trace'], headroom: float = DEFAULTS['headroom'],
+                 min_samples: int = DEFAULTS['min_samples'], **unknown):
+        super().__init__(seed=seed)
+        if unknown:
+            raise MethodError(f'rls: unknown hyperparameter(s) {", ".join(sorted(unknown))}; '
+                              f'known: {", ".join(sorted(DEFAULTS))}')
+        try:
+            self.forgetting = float(forgetting)
+            self.p0 = float(p0)
+            self.max_trace = float(max_trace)
+            self.headroom = float(headroom)
+            self.min_samples = int(min_samples)
+        except (TypeError, ValueError) as exc:
+            raise MethodError(f'rls: bad hyperparameter value: {exc}') from None
+        if not 0.9 <= self.forgetting <= 1.0:
+            raise MethodError(f'rls: forgetting must be in [0.9, 1], got {self.forgetting}')
+        if not (np.isfinite(self.p0) and self.p0 > 0):
+            raise MethodError(f'rls: p0 must be > 0, got {self.p0}')
+        if not (np.isfinite(self.max_trace) and self.max_trace > 0):
+            raise MethodError(f'rls: max_trace must be > 0, got {self.max_trace}')
+        if not 1.0 <= self.headroom <= 10.0:
+            raise MethodError(f'rls: headroom must be in [1, 10], got {self.headroom}')
+        if self.min_samples < 0:
+            raise MethodError(f'rls: min_samples must be >= 0, got {self.min_samples}')
+        self.theta = np.zeros((N_FEATURES, N_OUT))
+        self.P = np.eye(N_FEATURES) * self.p0
+        self.n_seen = 0
+        self.n_rescales = 0
+
+    def hyperparameters(self) -> dict:
+        return {'forgetting': self.forgetting, 'p0': self.p0, 'max_trace': self.max_trace,
+                'headroom': self.headroom, 'min_samples': self.min_samples}
+
+    # -- scaling ------------------------------------------------------------------------------
+    def _rescale_to(self, new_scale: np.ndarray) -> None:
+        new_scale = np.asarray(new_scale, dtype=float)
+        if self.scaler.scale is None:
+            self.scaler = MaxAbsScaler(new_scale)
+            return
+        old = self.scaler.scale
+        d = _feature_scale(new_scale) / _feature_scale(old)          # phi_new = phi_old / d ... see below
+        # phi_i(x/s') = phi_i(x)/c_i(s') = phi_i(x/s) * c_i(s)/c_i(s');  with d_i = c_i(s')/c_i(s):
+        # y_k/s'_k = sum_i theta'_ik phi_i(x/s') must equal (s_k/s'_k) sum_i theta_ik phi_i(x/s)
+        # => theta'_ik = theta_ik * d_i * s_k / s'_k ; P' = D P D (P ~ inverse information of phi).
+        out_ratio = old[:N_OUT] / new_scale[:N_OUT]
+        self.theta = self.theta * d[:, None] * out_ratio[None, :]
+        self.P = self.P * d[:, None] * d[None, :]
+        self.scaler = MaxAbsScaler(new_scale)
+        self.n_rescales += 1
+
+    def _update_scale(self, x: np.ndarray) -> None:
+        a = np.abs(x)
+        if self.scaler.scale is None:
+            s = np.where(a > 0, a * self.headroom, 1.0)
+            self._rescale_to(s)
+            return
+        s = self.scaler.scale
+        grow = a > s
+        if np.any(grow):
+            # a column stuck at the 'all zero' scale of 1 may be much larger than its data: fine
+            new = s.copy()
+            new[grow] = a[grow] * self.headroom
+            self._rescale_to(new)
+
+    # -- learning -----------------------------------------------------------------------------
+    def _check_pair(self, s, s_next):
+        s = np.asarray(s, dtype=float).reshape(-1)
+        s_next = np.asarray(s_next, dtype=float).reshape(-1)
+        if s.size != N_IN or s_next.size < N_OUT:
+            raise MethodError(f'rls: expected states of 4 values, got {s.size} and {s_next.size}')
+        if not (np.all(np.isfinite(s)) and np.all(np.isfinite(s_next[:N_OUT]))):
+            raise MethodError('rls: NaN or infinite value in a transition')
+        return s, s_next
+
+    def observe(self, s: np.ndarray, s_next: np.ndarray) -> None:
+        s, s_next = self._check_pair(s, s_next)
+        self._update_scale(s)
+        self._update_scale(np.concatenate([s_next[:N_OUT], s[N_OUT:]]))
+        sc = self.scaler.scale
+        phi = poly3_features(s / sc)
+        y = (s_next[:N_OUT] - s[:N_OUT]) / sc[:N_OUT]
+        P = self.P
+        Pphi = P @ phi
+        denom = self.forgetting + phi @ Pphi
+        k = Pphi / denom
+        err = y - phi @ self.theta
+        self.theta += np.outer(k, err)
+        lam = self.forgetting if np.trace(P) < self.max_trace else 1.0
+        P -= np.outer(k, Pphi)
+        if lam != 1.0:
+            P /= lam
+        self.n_seen += 1
+        if self.n_seen % 256 == 0:
+            # keep P symmetric against round-off
+            self.P = 0.5 * (P + P.T)
+
+    def update(self, n_steps: int = 1) -> dict:
+        """RLS learns inside :meth:`observe`; there is nothing left to do."""
+        return {'n_seen': self.n_seen}
+
+    def fit(self, S: np.ndarray, S_next: np.ndarray, budget_s: Optional[float] = None,
+            callback: Optional[Callable[[dict], None]] = None) -> dict:
+        S = np.asarray(S, dtype=float)
+        S_next = np.asarray(S_next, dtype=float)
+        if S.ndim != 2 or S.shape[1] != N_IN or S_next.shape[0] != S.shape[0] or S_next.shape[1] < N_OUT:
+            raise MethodError(f'rls: fit expects (M, 4) and (M, 4) arrays, got {S.shape} and {S_next.shape}')
+        t0 = time.perf_counter()
+        for i in range(S.shape[0]):
+            self.observe(S[i], S_next[i])
+        return {'method': self.name, 'n_transitions': int(S.shape[0]), 't_time_s': time.perf_counter() - t0}
+
+    @property
+    def ready(self) -> bool:
+        return self.scaler.fitted and self.n_seen >= self.min_samples
+
+    # -- prediction ---------------------------------------------------------------------------
+    def predict(self, s: np.ndarray) -> np.ndarray:
+        s = np.asarray(s, dtype=float)
+        if s.shape[-1] != N_IN:
+            raise MethodError(f'rls: predict expects states of 4 values, got shape {s.shape}')
+        if not self.scaler.fitted:
+            raise MethodError('rls: predict called before any transition was observed')
+        sc = self.scaler.scale
+        phi = poly3_features(s / sc)
+        return s[..., :N_OUT] + (phi @ self.theta) * sc[:N_OUT]
+
+    # -- persistence --------------------------------------------------------------------------
+    def get_state(self) -> Tuple[dict, Dict[str, np.ndarray]]:
+        cfg = {'method': self.name, 'seed': self.seed, 'hyperparameters': self.hyperparameters(),
+               'scaler': self.scaler.to_dict(), 'n_seen': int(self.n_seen), 'n_features': N_FEATURES,
+               'features': 'poly3: 1, x_i, x_i x_j, x_i x_j x_k (i<=j<=k) of MaxAbs-normalised [u, v, r, delta]'}
+        return cfg, {'theta': self.theta.copy(), 'P': self.P.copy()}
+
+    @classmethod
+    def from_state(cls, config: dict, tensors: Dict[str, np.ndarray]) -> 'RLS':
+        if not isinstance(config, dict):
+            raise MethodError('rls: model configuration is not a JSON object')
+        if config.get('method', cls.name) != cls.name:
+            raise MethodError(f'rls: model is of method {config.get("method")!r}, not {cls.name!r}')
+        if config.get('n_features', N_FEATURES) != N_FEATURES:
+            raise MethodError(f'rls: model has {config.get("n_features")} features, this version {N_FEATURES}')
+        hp = config.get('hyperparameters', {})
+        if not isinstance(hp, dict):
+            raise MethodError('rls: hyperparameters are not a JSON object')
+        obj = cls(seed=int(config.get('seed', 0)), **hp)
+        try:
+            theta = np.asarray(tensors['theta'], dtype=float)
+            P = np.asarray(tensors['P'], dtype=float)
+        except KeyError as exc:
+            raise MethodError(f'rls: model lacks tensor {exc.args[0]!r}') from None
+        if theta.shape != (N_FEATURES, N_OUT) or P.shape != (N_FEATURES, N_FEATURES):
+            raise MethodError(f'rls: tensor shapes theta {theta.shape}, P {P.shape}; expected '
+                              f'({N_FEATURES}, {N_OUT}) and ({N_FEATURES}, {N_FEATURES})')
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(P))):
+            raise MethodError('rls: NaN or infinite values in the model tensors')
+        sc = config.get('scaler')
+        if sc is not None:
+            try:
+                obj.scaler = MaxAbsScaler.from_dict(sc)
+            except Exception as exc:   # ScalerError
+                raise MethodError(f'rls: {exc}') from None
+            if obj.scaler.fitted and obj.scaler.scale.size != N_IN:
+                raise MethodError(f'rls: scaler has {obj.scaler.scale.size} columns, expected {N_IN}')
+        obj.theta = theta.copy()
+        obj.P = P.copy()
+        obj.n_seen = int(config.get('n_seen', 0))
+        return obj

@@ -1,0 +1,928 @@
+"""Online identification core (no rclpy): what the ``identifier`` node does between its topics.
+
+Pieces, each usable and tested on its own:
+
+* :class:`TransitionFormer` — turns the stream of states and the held rudder into transitions
+  ``(s_t, s_t+1)`` on the sample interval ``dt``, with the pairing rules below, and counts every
+  rejected input by reason.
+* :class:`WindowMetrics` — sliding-window one-step RMSE per DOF of each predictor against what
+  actually happened next, persistence's, the skill score and R² (of the state and of the increment).
+* :class:`BestSelector` — picks the predictor with the lower window RMSE, with hysteresis.
+* :class:`Trainer` — runs the learning agent's ``observe``/``update`` off the subscription path, in a
+  separate process (default) or a thread, with a bounded hand-off of transitions and a periodic
+  weight sync back to a predict-side copy.
+* :class:`OnlineIdentifier` — ties them together: ``on_rudder``, ``on_state`` → a prediction to
+  publish, ``diagnostics()``, ``models()`` for saving.
+
+Pairing rules (:class:`TransitionFormer`)
+-----------------------------------------
+``dt`` is a parameter; 0 means "from the stream": the median of the first ``dt_estimate_samples``
+positive intervals (states before that are counted ``dt_estimation`` and not paired). A state of
+stamp ``t`` following the last paired state (stamp ``t0``) of the same segment:
+
+* ``t - t0 < 0.5 dt`` (faster than ``dt``): not paired (``decimated``), but predicted for;
+* ``0.5 dt <= t - t0 <= 1.5 dt``: the transition ``(s_t0, s_t)`` is formed;
+* ``t - t0 > 1.5 dt``: a ``gap`` — no transition across it, pairing restarts at ``t``;
+* ``t == t0``: ``duplicate``, rejected;
+* ``t < t0``: a jump backwards. One such message alone is ``out_of_order`` (rejected); if the next
+  state continues from it (later than it, within 1.5 dt, still before ``t0``), the jump is
+  *sustained* — a bag looping or an older bag of a series — and a new segment starts there
+  (``segments`` counter): what was learned is kept, pairing restarts in the new segment.
+  The state that opened the segment gets no prediction (it was judged before it was confirmed).
+
+The rudder (``std_msgs/Float64`` carries no stamp) is held from message to message. Its age is
+measured on the state stream's own clock, so it does not matter whether the node runs on wall or
+simulated time: a rudder message is dated by the stamp of the latest state received before it.
+At a state of stamp ``t`` the held rudder is *stale* when ``t - date > rudder_timeout``; the default
+``rudder_timeout = 0`` means 2.5·dt, i.e. the rudder must have been refreshed since the state
+before last (one lost rudder message at the state rate is tolerated, two are not). A state with a
+stale rudder is still predicted for with the held value (as a control loop would hold it), counted
+``stale_rudder``, and not paired on either side. A state before any rudder is ``no_rudder``.
+
+Values: NaN/Inf or beyond physical limits (``|u|, |v| > 100 m/s``, ``|r| > 10 rad/s``,
+``|delta| > pi/2``) are ``nonfinite`` / ``out_of_range``; stamps ``<= 0`` are ``zero_stamp``. None of
+the rejected inputs reaches a method, the scaler or the window.
+
+Scaling (why learned weights stay valid)
+----------------------------------------
+The agent's MaxAbs scaler (Eq. 21) and, for ``per-ddpg``, the one-step scale sigma_delta, are fitted
+once on the first ``warmup_samples`` transitions and then fixed for the life of the model: later
+values beyond the warm-up maximum are simply > 1 in normalised units, the weights keep their
+meaning, and a saved model carries the scaler it was trained with. RLS keeps its scale current
+exactly instead (see :mod:`ship_ident.learning.rls`). Nothing is published before the warm-up ends.
+"""
+from __future__ import annotations
+
+import math
+import os
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+
+from ship_ident.errors import ShipIdentError
+
+REJECTION_REASONS = ('nonfinite', 'out_of_range', 'zero_stamp', 'duplicate', 'out_of_order', 'no_rudder',
+                     'stale_rudder', 'gap', 'decimated', 'dt_estimation', 'rudder_nonfinite',
+                     'rudder_out_of_range', 'handoff_dropped')
+# ``gap``, ``decimated``, ``stale_rudder``, ``dt_estimation`` are states that were *predicted for*
+# but not paired; the others were dropped. ``segments`` counts sustained jumps back.
+
+U_MAX = 100.0        # m/s   (|u|, |v|): no ship moves at 200 knots
+R_MAX = 10.0         # rad/s (|r|): about 570 deg/s
+DELTA_MAX = math.pi / 2
+
+
+class OnlineError(ShipIdentError):
+    """Bad configuration of the online identifier, or a trainer that failed."""
+
+
+# =============================================================================================
+# transitions
+# =============================================================================================
+@dataclass
+class StateEvent:
+    """What :meth:`TransitionFormer.on_state` made of one state message."""
+
+    t: float
+    s: Optional[np.ndarray] = None          # [u, v, r, delta] SI, None when dropped
+    predict: bool = False                    # a prediction may be published for it
+    reason: Optional[str] = None             # rejection / not-paired reason, None when paired or first
+    transition: Optional[Tuple[np.ndarray, np.ndarray]] = None   # (s_prev, s) formed by this state
+    prev_t: Optional[float] = None           # stamp of s_prev when a transition was formed
+    new_segment: bool = False
+
+
+class TransitionFormer:
+    """Pairs states on the interval ``dt`` (see the module docstring for the rules)."""
+
+    def __init__(self, dt: float = 0.0, gap_factor: float = 1.5, min_factor: float = 0.5,
+                 rudder_timeout: float = 0.0, dt_estimate_samples: int = 10):
+        if not (dt >= 0 and math.isfinite(dt)):
+            raise OnlineError(f'dt must be >= 0 (0 = from the stream), got {dt}')
+        if not gap_factor > 1.0:
+            raise OnlineError(f'gap_factor must be > 1, got {gap_factor}')
+        if not 0.0 <= min_factor < 1.0:
+            raise OnlineError(f'min_factor must be in [0, 1), got {min_factor}')
+        if not (rudder_timeout >= 0 and math.isfinite(rudder_timeout)):
+            raise OnlineError(f'rudder_timeout must be >= 0 (0 = 2.5 dt), got {rudder_timeout}')
+        if dt_estimate_samples < 1:
+            raise OnlineError(f'dt_estimate_samples must be >= 1, got {dt_estimate_samples}')
+        self.dt = float(dt)
+        self.dt_from_stream = dt == 0
+        self.gap_factor = float(gap_factor)
+        self.min_factor = float(min_factor)
+        self._rudder_timeout = float(rudder_timeout)
+        self.dt_estimate_samples = int(dt_estimate_samples)
+        self.counts: Dict[str, int] = {k: 0 for k in REJECTION_REASONS}
+        self.counts['segments'] = 0
+        self.n_states = 0
+        self.n_rudders = 0
+        self.n_transitions = 0
+        self.reset_stream()
+
+    def reset_stream(self) -> None:
+        """Forget the stream position (not the counters, not dt)."""
+        self._rudder: Optional[float] = None
+        self._rudder_date: Optional[float] = None     # latest state stamp when the rudder arrived
+        self._last_t: Optional[float] = None           # latest state stamp accepted in this segment
+        self._anchor: Optional[Tuple[float, np.ndarray]] = None   # last state that can start a pair
+        self._pending: Optional[Tuple[float, np.ndarray, bool]] = None  # candidate start of a segment
+        self._intervals: List[float] = []
+        self._est_last_t: Optional[float] = None
+
+    @property
+    def dt_known(self) -> bool:
+        return self.dt > 0
+
+    @property
+    def rudder_timeout(self) -> float:
+        if self._rudder_timeout > 0:
+            return self._rudder_timeout
+        return 2.5 * self.dt if self.dt > 0 else math.inf
+
+    @property
+    def rudder(self) -> Optional[float]:
+        return self._rudder
+
+    def _count(self, reason: str) -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+
+    # -- inputs -------------------------------------------------------------------------------
+    def on_rudder(self, delta: float) -> bool:
+        """Hold a new rudder angle (rad, core convention). Returns False (and counts) if rejected."""
+        try:
+            delta = float(delta)
+        except (TypeError, ValueError):
+            self._count('rudder_nonfinite')
+            return False
+        if not math.isfinite(delta):
+            self._count('rudder_nonfinite')
+            return False
+        if abs(delta) > DELTA_MAX:
+            self._count('rudder_out_of_range')
+            return False
+        self.n_rudders += 1
+        self._rudder = delta
+        self._rudder_date = self._last_t
+        return True
+
+    def _rudder_fresh(self, t: float) -> bool:
+        if self._rudder_date is None:      # arrived before any state of this segment: fresh
+            return True
+        age = t - self._rudder_date
+        return age <= self.rudder_timeout + 1e-9 * max(1.0, abs(t))
+
+    def on_state(self, t: float, u: float, v: float, r: float) -> StateEvent:
+        self.n_states += 1
+        ev = StateEvent(t=float(t))
+        vals = (t, u, v, r)
+        if not all(math.isfinite(x) for x in vals):
+            self._count('nonfinite')
+            ev.reason = 'nonfinite'
+            return ev
+        if abs(u) > U_MAX or abs(v) > U_MAX or abs(r) > R_MAX:
+            self._count('out_of_range')
+            ev.reason = 'out_of_range'
+            return ev
+        if t <= 0.0:
+            self._count('zero_stamp')
+            ev.reason = 'zero_stamp'
+            return ev
+        if self._rudder is None:
+            self._count('no_rudder')
+            ev.reason = 'no_rudder'
+            return ev
+
+        if not self.dt_known:
+            return self._estimate_dt(ev, u, v, r)
+
+        last = self._last_t
+        if last is not None and t == last:
+            self._count('duplicate')
+            ev.reason = 'duplicate'
+            return ev
+        if last is not None and t < last:
+            return self._back_jump(ev, u, v, r)
+        # t is ahead of the stream: a pending candidate segment was a single late message
+        if self._pending is not None:
+            self._count('out_of_order')
+            self._pending = None
+        return self._accept(ev, u, v, r)
+
+    # -- helpers ------------------------------------------------------------------------------
+    def _state(self, u, v, r) -> np.ndarray:
+        return np.array([u, v, r, self._rudder], dtype=float)
+
+    def _estimate_dt(self, ev: StateEvent, u, v, r) -> StateEvent:
+        t = ev.t
+        if self._est_last_t is not None:
+            d = t - self._est_last_t
+            if d > 0:
+                self._intervals.append(d)
+            elif d < 0:
+                self._intervals.clear()       # a jump back while estimating: start over
+        self._est_last_t = t
+        if len(self._intervals) >= self.dt_estimate_samples:
+            self.dt = float(np.median(self._intervals))
+            self._intervals.clear()
+            # this state is the first of the stream proper
+            self._last_t = None
+            return self._accept(ev, u, v, r)
+        self._count('dt_estimation')
+        ev.reason = 'dt_estimation'
+        return ev
+
+    def _back_jump(self, ev: StateEvent, u, v, r) -> StateEvent:
+        t = ev.t
+        # the rudder held now may be dated on the old segment's clock; it is judged again when the
+        # segment is confirmed (re-dated to the segment's first stamp)
+        fresh = True
+        if self._pending is not None:
+            pt, ps, pfresh = self._pending
+            d = t - pt
+            if 0 < d <= self.gap_factor * self.dt:
+                # sustained: a new segment starting at the pending state
+                self._pending = None
+                self._count('segments')
+                self._last_t = pt
+                self._anchor = (pt, ps) if pfresh else None
+                # the rudder was dated on the old segment's clock: re-date it on the new one
+                self._rudder_date = pt
+                ev.new_segment = True
+                return self._accept(ev, u, v, r)
+            # not a continuation of the candidate: the candidate was a single late message;
+            # this one becomes the new candidate
+            self._count('out_of_order')
+        self._pending = (t, self._state(u, v, r), fresh)
+        ev.reason = 'out_of_order'    # provisional: counted when resolved (see above / on_state)
+        return ev
+
+    def _accept(self, ev: StateEvent, u, v, r) -> StateEvent:
+        t = ev.t
+        s = self._state(u, v, r)
+        ev.s = s
+        ev.predict = True
+        fresh = self._rudder_fresh(t)
+        anchor = self._anchor
+        self._last_t = t
+        if not fresh:
+            self._count('stale_rudder')
+            ev.reason = 'stale_rudder'
+            self._anchor = None
+            return ev
+        if anchor is None:
+            self._anchor = (t, s)
+            return ev
+        d = t - anchor[0]
+        if d < self.min_factor * self.dt:
+            self._count('decimated')
+            ev.reason = 'decimated'
+            return ev
+        if d > self.gap_factor * self.dt:
+            self._count('gap')
+            ev.reason = 'gap'
+            self._anchor = (t, s)
+            return ev
+        ev.transition = (anchor[1], s)
+        ev.prev_t = anchor[0]
+        self._anchor = (t, s)
+        self.n_transitions += 1
+        return ev
+
+    @property
+    def anchor_t(self) -> Optional[float]:
+        return None if self._anchor is None else self._anchor[0]
+
+
+# =============================================================================================
+# window metrics
+# =============================================================================================
+class WindowMetrics:
+    """Sliding window of one-step errors of several predictors on the same transitions.
+
+    ``add(actual_prev, actual_next, predictions)``: ``predictions`` maps a name to the predicted
+    next [u, v, r] made at ``actual_prev`` (or None if that predictor had none); persistence is
+    always included (name ``persistence``). Only transitions where every listed predictor has a
+    prediction are comparable; each predictor's window keeps its own rows.
+    """
+
+    def __init__(self, size: int = 600):
+        if size < 2:
+            raise OnlineError(f'diagnostics window must hold >= 2 transitions, got {size}')
+        self.size = int(size)
+        self._next: deque = deque(maxlen=self.size)      # actual s_t+1 [u, v, r]
+        self._incr: deque = deque(maxlen=self.size)      # actual increment
+        self._err: Dict[str, deque] = {}
+        self._err_rows: Dict[str, deque] = {}            # (next, incr) rows the predictor was judged on
+        self.n_added = 0
+
+    def reset(self) -> None:
+        self.__init__(self.size)
+
+    def add(self, s_prev: np.ndarray, s_next: np.ndarray, predictions: Dict[str, Optional[np.ndarray]]):
+        y = np.asarray(s_next[:3], dtype=float)
+        incr = y - np.asarray(s_prev[:3], dtype=float)
+        self.n_added += 1
+        self._next.append(y)
+        self._incr.append(incr)
+        preds = dict(predictions)
+        preds['persistence'] = np.asarray(s_prev[:3], dtype=float)
+        for name, p in preds.items():
+            if p is None:
+                continue
+            if name not in self._err:
+                self._err[name] = deque(maxlen=self.size)
+                self._err_rows[name] = deque(maxlen=self.size)
+            self._err[name].append(np.asarray(p, dtype=float) - y)
+            self._err_rows[name].append((y, incr))
+
+    def names(self) -> List[str]:
+        return list(self._err)
+
+    def count(self, name: str) -> int:
+        return len(self._err.get(name, ()))
+
+    def rmse(self, name: str) -> Optional[np.ndarray]:
+        """Window RMSE per DOF (SI), or None when the predictor has fewer than 2 rows."""
+        e = self._err.get(name)
+        if e is None or len(e) < 2:
+            return None
+        a = np.asarray(e)
+        return np.sqrt(np.mean(a * a, axis=0))
+
+    def metrics(self, name: str, scale: Optional[np.ndarray] = None) -> Optional[dict]:
+        """RMSE per DOF (SI), its mean in normalised units (``scale`` = MaxAbs of u, v, r), the skill
+        against persistence on the same rows, R² of the next state and of the increment per DOF."""
+        e = self._err.get(name)
+        if e is None or len(e) < 2:
+            return None
+        err = np.asarray(e)
+        rows = self._err_rows[name]
+        y = np.asarray([r[0] for r in rows])
+        incr = np.asarray([r[1] for r in rows])
+        sse = np.sum(err * err, axis=0)
+        rmse = np.sqrt(sse / err.shape[0])
+        # persistence on exactly these rows: its error is -incr
+        p_rmse = np.sqrt(np.mean(incr * incr, axis=0))
+        sst = np.sum((y - y.mean(axis=0)) ** 2, axis=0)
+        sst_i = np.sum((incr - incr.mean(axis=0)) ** 2, axis=0)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            r2 = np.where(sst > 0, 1.0 - sse / sst, np.nan)
+            r2i = np.where(sst_i > 0, 1.0 - sse / sst_i, np.nan)
+        sc = np.ones(3) if scale is None else np.asarray(scale, dtype=float)[:3]
+        mean_norm = float(np.mean(rmse / sc))
+        p_mean_norm = float(np.mean(p_rmse / sc))
+        skill = 1.0 - mean_norm / p_mean_norm if p_mean_norm > 0 else float('nan')
+        return {'n': int(err.shape[0]), 'rmse': rmse, 'rmse_mean_norm': mean_norm,
+                'persistence_rmse_mean_norm': p_mean_norm, 'skill': float(skill), 'r2': r2, 'r2_increment': r2i}
+
+
+class BestSelector:
+    """Chooses the candidate with the lower window RMSE, switching only when another candidate has
+    been better by ``margin`` (relative) for ``patience`` consecutive evaluations (hysteresis)."""
+
+    def __init__(self, candidates: Sequence[str], margin: float = 0.1, patience: int = 5):
+        if not candidates:
+            raise OnlineError('best selector needs at least one candidate')
+        if not 0.0 <= margin < 1.0:
+            raise OnlineError(f'selector margin must be in [0, 1), got {margin}')
+        self.candidates = list(candidates)
+        self.margin = float(margin)
+        self.patience = max(1, int(patience))
+        self.current: Optional[str] = None
+        self._challenger: Optional[str] = None
+        self._streak = 0
+        self.switches = 0
+
+    def update(self, scores: Dict[str, Optional[float]]) -> Optional[str]:
+        """``scores``: window RMSE (lower is better) per candidate, None when not available."""
+        avail = {k: v for k, v in scores.items() if k in self.candidates and v is not None and math.isfinite(v)}
+        if not avail:
+            return self.current
+        best = min(avail, key=avail.get)
+        if self.current is None or self.current not in avail:
+            if self.current is not None and self.current != best:
+                self.switches += 1
+            self.current = best
+            self._challenger, self._streak = None, 0
+            return self.current
+        if best != self.current and avail[best] < (1.0 - self.margin) * avail[self.current]:
+            if best == self._challenger:
+                self._streak += 1
+            else:
+                self._challenger, self._streak = best, 1
+            if self._streak >= self.patience:
+                self.current = best
+                self.switches += 1
+                self._challenger, self._streak = None, 0
+        else:
+            self._challenger, self._streak = None, 0
+        return self.current
+
+
+# =============================================================================================
+# trainer
+# =============================================================================================
+def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: dict, initial,
+                  updates_per_sample: float, sync_period_s: float, burst: int, warmup: int,
+                  torch_threads: int):
+    """Body of the training worker (a process or a thread). Never raises: errors go to ``out_q``."""
+    try:
+        try:
+            import torch
+            torch.set_num_threads(max(1, int(torch_threads)))
+        except Exception:   # torch missing is fine for numpy methods
+            pass
+        from ship_ident.learning.base import make_method, method_class
+        if initial is not None:
+            cfg, tensors = initial
+            method = method_class(method_name).from_state(cfg, tensors)
+            warm = True
+        else:
+            method = make_method(method_name, seed=seed, **hyperparameters)
+            warm = False
+        warm_buf: List[np.ndarray] = []
+        n_obs = 0
+        n_updates = 0
+        credit = 0.0
+        last_sync = time.monotonic()
+        rate_t0, rate_n0 = last_sync, 0
+        updates_per_s = 0.0
+        stats: dict = {}
+        dirty = initial is not None
+        running = True
+
+        def observe_rows(rows):
+            nonlocal n_obs
+            for row in rows:
+                method.observe(row[:4], row[4:])
+                n_obs += 1
+
+        def send_state(reason):
+            nonlocal dirty
+            cfg, tensors = method.get_state()
+            msg = ('state', reason, cfg, tensors, {**stats, 'n_observed': n_obs, 'n_updates': n_updates,
+                                                 'updates_per_s': updates_per_s})
+            if reason == 'periodic':
+                try:
+                    out_q.put_nowait(msg)
+                except queue.Full:
+                    return
+            else:
+                out_q.put(msg, timeout=10.0)
+            dirty = False
+
+        while running:
+            block = not (warm and (updates_per_sample == 0 or credit >= 1.0))
+            try:
+                item = cmd_q.get(timeout=0.05) if block else cmd_q.get_nowait()
+            except queue.Empty:
+                item = None
+            while item is not None:
+                kind = item[0]
+                if kind == 'data':
+                    rows = item[1]
+                    if not warm:
+                        warm_buf.append(rows)
+                        if sum(len(b) for b in warm_buf) >= warmup:
+                            allrows = np.concatenate(warm_buf)
+                            warm_buf = []
+                            fix = getattr(method, 'fix_scaling', None)
+                            if callable(fix):
+                                fix(allrows[:, :4], allrows[:, 4:])
+                            elif not method.scaler.fitted:
+                                method.scaler.fit(np.concatenate([allrows[:, :4], allrows[:, 4:]]))
+                            observe_rows(allrows)
+                            credit += updates_per_sample * len(allrows)
+                            warm = True
+                    else:
+                        observe_rows(rows)
+                        credit += updates_per_sample * len(rows)
+                elif kind == 'sync':
+                    send_state('sync')
+                elif kind == 'reset':
+                    method = make_method(method_name, seed=seed, **hyperparameters)
+                    warm, warm_buf, credit, n_obs, n_updates, stats = False, [], 0.0, 0, 0, {}
+                    try:
+                        out_q.put(('reset_done',), timeout=10.0)
+                    except queue.Full:
+                        pass
+                elif kind == 'stop':
+                    running = False
+                    break
+                try:
+                    item = cmd_q.get_nowait()
+                except queue.Empty:
+                    item = None
+            if not running:
+                break
+            if warm and (updates_per_sample == 0 or credit >= 1.0):
+                k = burst if updates_per_sample == 0 else int(min(burst, credit))
+                st = method.update(k)
+                if isinstance(st, dict):
+                    stats = {key: val for key, val in st.items() if isinstance(val, (int, float, str, bool))}
+                n_updates += k
+                credit -= 0 if updates_per_sample == 0 else k
+                dirty = True
+            now = time.monotonic()
+            if now - rate_t0 >= 1.0:
+                updates_per_s = (n_updates - rate_n0) / (now - rate_t0)
+                rate_t0, rate_n0 = now, n_updates
+            if warm and dirty and now - last_sync >= sync_period_s:
+                last_sync = now
+                send_state('periodic')
+    except BaseException as exc:   # report, never hang the node
+        try:
+            out_q.put(('error', f'{type(exc).__name__}: {exc}'), timeout=1.0)
+        except Exception:
+            pass
+
+
+class Trainer:
+    """Runs a method's ``observe``/``update`` in a worker, off the caller's thread.
+
+    ``mode='process'`` (default) uses a spawned process: training never holds the caller's GIL.
+    ``mode='thread'`` uses a thread (the GIL is shared: measure before choosing it).
+    Transitions go through a bounded queue (``queue_size`` batches; a full queue drops the batch
+    and counts it); weights come back every ``sync_period_s`` as ``(config, tensors)``, from which the
+    caller rebuilds its own predict-side copy (:meth:`poll`).
+    """
+
+    def __init__(self, method_name: str, seed: int = 0, hyperparameters: Optional[dict] = None,
+                 initial=None, updates_per_sample: float = 0.0, sync_period_s: float = 1.0, burst: int = 4,
+                 warmup: int = 300, mode: str = 'process', queue_size: int = 64, batch_rows: int = 8,
+                 torch_threads: int = 1):
+        if mode not in ('process', 'thread'):
+            raise OnlineError(f'trainer mode must be process or thread, got {mode!r}')
+        if updates_per_sample < 0:
+            raise OnlineError(f'updates_per_sample must be >= 0, got {updates_per_sample}')
+        self.method_name = method_name
+        self.mode = mode
+        self.batch_rows = max(1, int(batch_rows))
+        self._rows: List[np.ndarray] = []
+        self.dropped_rows = 0
+        self.sent_rows = 0
+        self.error: Optional[str] = None
+        self.last_stats: dict = {}
+        args = (method_name, int(seed), dict(hyperparameters or {}), initial, float(updates_per_sample),
+                float(sync_period_s), int(burst), int(warmup), int(torch_threads))
+        if mode == 'process':
+            import multiprocessing as mp
+            ctx = mp.get_context('spawn')
+            self._cmd = ctx.Queue(maxsize=queue_size)
+            self._out = ctx.Queue(maxsize=2)
+            self._worker = ctx.Process(target=_trainer_loop, args=(self._cmd, self._out) + args,
+                                       name=f'ship_ident-trainer-{method_name}', daemon=True)
+        else:
+            self._cmd = queue.Queue(maxsize=queue_size)
+            self._out = queue.Queue(maxsize=2)
+            self._worker = threading.Thread(target=_trainer_loop, args=(self._cmd, self._out) + args,
+                                            name=f'trainer-{method_name}', daemon=True)
+        self._worker.start()
+
+    @property
+    def alive(self) -> bool:
+        return self._worker.is_alive()
+
+    def submit(self, s: np.ndarray, s_next: np.ndarray) -> None:
+        """Queue one transition (sent in batches of ``batch_rows``; see :meth:`flush`)."""
+        self._rows.append(np.concatenate([s, s_next]))
+        if len(self._rows) >= self.batch_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._rows:
+            return
+        rows = np.asarray(self._rows)
+        self._rows = []
+        try:
+            self._cmd.put_nowait(('data', rows))
+            self.sent_rows += len(rows)
+        except queue.Full:
+            self.dropped_rows += len(rows)
+
+    def poll(self):
+        """Latest ``(config, tensors, stats)`` the worker synced, or None; records worker errors."""
+        latest = None
+        while True:
+            try:
+                msg = self._out.get_nowait()
+            except queue.Empty:
+                break
+            except (EOFError, OSError):
+                break
+            if msg[0] == 'state':
+                latest = msg
+            elif msg[0] == 'error':
+                self.error = msg[1]
+        if latest is None:
+            return None
+        self.last_stats = latest[4]
+        return latest[2], latest[3], latest[4]
+
+    def request_state(self, timeout: float = 10.0):
+        """Ask for the current weights now and wait for them (for a save); None on timeout."""
+        self.flush()
+        try:
+            self._cmd.put(('sync',), timeout=timeout)
+        except queue.Full:
+            return None
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                msg = self._out.get(timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Empty:
+                break
+            if msg[0] == 'state':
+                self.last_stats = msg[4]
+                if msg[1] == 'sync':
+                    return msg[2], msg[3], msg[4]
+            elif msg[0] == 'error':
+                self.error = msg[1]
+                return None
+        return None
+
+    def reset(self, timeout: float = 10.0) -> bool:
+        self._rows = []
+        try:
+            self._cmd.put(('reset',), timeout=timeout)
+        except queue.Full:
+            return False
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            try:
+                msg = self._out.get(timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Empty:
+                break
+            if msg[0] == 'reset_done':
+                return True
+        return False
+
+    def stop(self, timeout: float = 5.0) -> None:
+        try:
+            self._cmd.put(('stop',), timeout=1.0)
+        except Exception:
+            pass
+        self._worker.join(timeout)
+        if self.mode == 'process' and self._worker.is_alive():
+            self._worker.terminate()
+            self._worker.join(1.0)
+        if self.mode == 'process':
+            for q in (self._cmd, self._out):
+                try:
+                    q.cancel_join_thread()
+                    q.close()
+                except Exception:
+                    pass
+
+    @property
+    def pid(self) -> Optional[int]:
+        return getattr(self._worker, 'pid', None)
+
+
+# =============================================================================================
+# the identifier core
+# =============================================================================================
+@dataclass
+class OnlineConfig:
+    dt: float = 0.0                     # s; 0 = median interval of the stream
+    warmup_samples: int = 300           # transitions before the agent's scaler is fixed and publishing starts
+    updates_per_sample: float = 0.0     # agent updates per transition; 0 = as many as the worker can
+    method: str = 'per-ddpg'            # published: per-ddpg (the agent) | rls | best
+    agent: str = 'per-ddpg'             # the learning agent trained in the worker ('' = none)
+    agent_hyperparameters: dict = field(default_factory=dict)
+    rls_hyperparameters: dict = field(default_factory=dict)
+    diagnostics_window: int = 600       # transitions in the sliding window
+    rudder_timeout: float = 0.0         # s; 0 = 2.5 dt
+    seed: int = 0
+    trainer_mode: str = 'process'       # process | thread
+    sync_period_s: float = 1.0
+    update_burst: int = 4
+    best_margin: float = 0.1
+    best_patience: int = 5
+
+
+@dataclass
+class Prediction:
+    stamp: float                 # state stamp + dt
+    uvr: np.ndarray              # predicted next [u, v, r], SI (core FRD)
+    method: str                  # which predictor produced it
+    state_stamp: float
+
+
+class OnlineIdentifier:
+    """The identifier's logic between its inputs and its outputs (no ROS)."""
+
+    def __init__(self, config: OnlineConfig, agent_initial=None, rls_initial=None, start_trainer: bool = True):
+        from ship_ident.learning.base import MethodError, method_class, method_names
+        from ship_ident.learning.rls import RLS
+        c = self.config = config
+        if c.method not in ('per-ddpg', 'rls', 'best'):
+            raise OnlineError(f'method must be per-ddpg, rls or best, got {c.method!r}')
+        if c.warmup_samples < 1:
+            raise OnlineError(f'warmup_samples must be >= 1, got {c.warmup_samples}')
+        self.former = TransitionFormer(dt=c.dt, rudder_timeout=c.rudder_timeout)
+        self.window = WindowMetrics(c.diagnostics_window)
+        try:
+            self.rls = RLS.from_state(*rls_initial) if rls_initial is not None else RLS(seed=c.seed, **c.rls_hyperparameters)
+        except MethodError as exc:
+            raise OnlineError(f'rls: {exc}') from None
+        self.agent_name = c.agent
+        self.agent_status = 'off'
+        self.agent = None                 # predict-side copy, rebuilt from the worker's syncs
+        self.agent_stats: dict = {}
+        self.trainer: Optional[Trainer] = None
+        self._agent_cls = None
+        if c.agent:
+            if c.agent not in method_names():
+                raise OnlineError(f'unknown agent {c.agent!r}; choose one of {", ".join(method_names())}')
+            self._agent_cls = method_class(c.agent)
+            if agent_initial is not None:
+                try:
+                    self.agent = self._agent_cls.from_state(*agent_initial)
+                except MethodError as exc:
+                    raise OnlineError(f'{c.agent}: {exc}') from None
+            self.agent_status = 'starting'
+            if start_trainer:
+                self.trainer = Trainer(c.agent, seed=c.seed, hyperparameters=c.agent_hyperparameters,
+                                       initial=agent_initial, updates_per_sample=c.updates_per_sample,
+                                       sync_period_s=c.sync_period_s, burst=c.update_burst,
+                                       warmup=c.warmup_samples, mode=c.trainer_mode)
+        self.selector = BestSelector([n for n in (self.agent_label, 'rls') if n], margin=c.best_margin,
+                                     patience=c.best_patience)
+        self.resumed = agent_initial is not None or rls_initial is not None
+        self.n_transitions = 0 if not self.resumed else c.warmup_samples
+        self.n_published = 0
+        self.n_predictable = 0
+        self._pending: Dict[str, np.ndarray] = {}     # predictions made at the current anchor
+        self._pending_t: Optional[float] = None
+        self._pending_apply = None
+        self.metric_scale: Optional[np.ndarray] = None   # MaxAbs of u, v, r over the warm-up (fixed)
+        self._maxabs = np.zeros(3)
+        self._eval_counter = 0
+        self.last_published_method: Optional[str] = None
+        self.agent_syncs = 0
+        if self.resumed:
+            for m in (self.agent, self.rls):
+                if m is not None and m.scaler.fitted:
+                    self.metric_scale = np.asarray(m.scaler.scale[:3], dtype=float).copy()
+                    break
+
+    @property
+    def agent_label(self) -> str:
+        return self.config.agent or ''
+
+    @property
+    def warm(self) -> bool:
+        return self.n_transitions >= self.config.warmup_samples
+
+    @property
+    def dt(self) -> float:
+        return self.former.dt
+
+    # -- inputs -------------------------------------------------------------------------------
+    def on_rudder(self, delta: float) -> bool:
+        return self.former.on_rudder(delta)
+
+    def on_state(self, t: float, u: float, v: float, r: float) -> Optional[Prediction]:
+        ev = self.former.on_state(t, u, v, r)
+        if ev.transition is not None:
+            s_prev, s = ev.transition
+            if self._pending_t == ev.prev_t:
+                self.window.add(s_prev, s, self._pending)
+            self.rls.observe(s_prev, s)
+            if self.trainer is not None:
+                self.trainer.submit(s_prev, s)
+            self.n_transitions += 1
+            if self.metric_scale is None:
+                self._maxabs = np.maximum(self._maxabs, np.abs(s_prev[:3]))
+                if self.warm:
+                    self.metric_scale = np.where(self._maxabs > 0, self._maxabs, 1.0)
+            self._eval_counter += 1
+            if self.config.method == 'best' and self._eval_counter % 10 == 0:
+                self._update_selector()
+        if not ev.predict:
+            return None
+        preds = self.predict_all(ev.s)
+        if self.former.anchor_t == ev.t:
+            self._pending = preds
+            self._pending_t = ev.t
+        if not self.warm:
+            return None
+        self.n_predictable += 1
+        name = self._published_name(preds)
+        if name is None:
+            return None
+        self.n_published += 1
+        self.last_published_method = name
+        return Prediction(stamp=ev.t + self.dt, uvr=preds[name], method=name, state_stamp=ev.t)
+
+    def predict_all(self, s: np.ndarray) -> Dict[str, np.ndarray]:
+        out = {}
+        if self.rls.ready:
+            out['rls'] = self.rls.predict(s)
+        if self.agent is not None and self.agent.ready:
+            out[self.agent_label] = np.asarray(self.agent.predict(s), dtype=float).reshape(3)
+        return out
+
+    def _published_name(self, preds) -> Optional[str]:
+        m = self.config.method
+        want = self.agent_label if m == 'per-ddpg' else ('rls' if m == 'rls' else self.selector.current)
+        if want in preds:
+            return want
+        # fallback while the wanted predictor is not ready: rls, then persistence
+        if 'rls' in preds:
+            return 'rls'
+        return None
+
+    def _update_selector(self):
+        scores = {}
+        for name in self.selector.candidates:
+            r = self.window.rmse(name)
+            if r is not None and self.metric_scale is not None:
+                scores[name] = float(np.mean(r / self.metric_scale))
+        self.selector.update(scores)
+
+    # -- housekeeping (call after publishing, or from a timer) --------------------------------
+    def poll_trainer(self, apply: bool = True) -> bool:
+        """Fetch the worker's latest weights; rebuild the predict-side agent. True if rebuilt."""
+        if self.trainer is None:
+            return False
+        self.trainer.flush()
+        got = self.trainer.poll()
+        if self.trainer.error:
+            self.agent_status = f'error: {self.trainer.error}'
+        if got is None:
+            if not self.trainer.alive and self.agent_status.startswith(('starting', 'training')):
+                self.agent_status = 'error: training worker exited'
+            return False
+        cfg, tensors, stats = got
+        self.agent_stats = stats
+        if not apply:
+            return False
+        self.agent = self._agent_cls.from_state(cfg, tensors)
+        self.agent_syncs += 1
+        self.agent_status = 'training'
+        return True
+
+    def reset(self) -> None:
+        """Forget everything learned (the stream position too) and start over."""
+        from ship_ident.learning.rls import RLS
+        self.rls = RLS(seed=self.config.seed, **self.config.rls_hyperparameters)
+        self.agent = None
+        self.agent_stats = {}
+        if self.trainer is not None:
+            self.trainer.reset()
+            self.agent_status = 'starting'
+        self.window.reset()
+        self.former.reset_stream()
+        self.n_transitions = 0
+        self.metric_scale = None
+        self._maxabs = np.zeros(3)
+        self.resumed = False
+        self._pending, self._pending_t = {}, None
+
+    def close(self) -> None:
+        if self.trainer is not None:
+            self.trainer.stop()
+            self.trainer = None
+
+    # -- outputs ------------------------------------------------------------------------------
+    def window_metrics(self) -> Dict[str, dict]:
+        out = {}
+        for name in self.window.names():
+            m = self.window.metrics(name, self.metric_scale)
+            if m is not None:
+                out[name] = m
+        return out
+
+    def rejections(self) -> Dict[str, int]:
+        c = dict(self.former.counts)
+        if self.trainer is not None:
+            c['handoff_dropped'] = self.trainer.dropped_rows
+        return c
+
+    def diagnostics(self) -> dict:
+        """A flat-ish JSON-able summary (the node turns it into DiagnosticStatus key/values)."""
+        d = {'states': self.former.n_states, 'rudders': self.former.n_rudders,
+             'transitions': self.n_transitions, 'warm': self.warm, 'dt': self.dt,
+             'published': self.n_published, 'published_method': self.last_published_method or '',
+             'method': self.config.method, 'agent': self.agent_label, 'agent_status': self.agent_status,
+             'agent_syncs': self.agent_syncs, 'best_current': self.selector.current or '',
+             'best_switches': self.selector.switches, 'rejections': self.rejections(),
+             'agent_stats': dict(self.agent_stats), 'window': self.window_metrics()}
+        return d
+
+    def models(self) -> Dict[str, Tuple[dict, dict]]:
+        """(config, tensors) of the learned models that can be saved now."""
+        out = {}
+        if self.rls.ready:
+            out['rls'] = self.rls.get_state()
+        if self.agent is not None:
+            out[self.agent_label] = self.agent.get_state()
+        return out

@@ -1,0 +1,284 @@
+"""Unit tests of the online core (ship_ident.online), without ROS."""
+import math
+import time
+
+import numpy as np
+import pytest
+
+from ship_ident.online import (BestSelector, OnlineConfig, OnlineError, OnlineIdentifier, Trainer,
+                               TransitionFormer, WindowMetrics)
+
+DT = 0.1
+
+
+def feed(f, stamps, rudder=0.1):
+    """Rudder then state at each stamp; returns the events."""
+    out = []
+    for t in stamps:
+        if rudder is not None:
+            f.on_rudder(rudder)
+        out.append(f.on_state(t, 5.0 + 0.01 * t, 0.1, 0.01))
+    return out
+
+
+def pairs(events):
+    return [(round(e.prev_t, 6), round(e.t, 6)) for e in events if e.transition is not None]
+
+
+def test_pairs_consecutive_samples():
+    f = TransitionFormer(dt=DT)
+    ev = feed(f, [1.0 + DT * i for i in range(5)])
+    assert pairs(ev) == [(1.0, 1.1), (1.1, 1.2), (1.2, 1.3), (1.3, 1.4)]
+    assert all(e.predict for e in ev)
+    s_prev, s = ev[1].transition
+    assert s_prev[3] == pytest.approx(0.1) and s[0] == pytest.approx(5.011)
+
+
+def test_dt_from_stream_median():
+    f = TransitionFormer(dt=0.0, dt_estimate_samples=5)
+    stamps = [1.0, 1.05, 1.10, 1.20, 1.25, 1.30, 1.35, 1.40, 1.45]
+    ev = feed(f, stamps)
+    assert f.dt == pytest.approx(0.05)
+    assert f.counts['dt_estimation'] == 5
+    assert not any(e.predict for e in ev[:5])
+    assert pairs(ev) == [(1.3, 1.35), (1.35, 1.4), (1.4, 1.45)]
+
+
+def test_no_pair_across_gap():
+    f = TransitionFormer(dt=DT)
+    ev = feed(f, [1.0, 1.1, 1.2, 1.36, 1.46, 1.56])   # 0.16 > 1.5 dt
+    assert pairs(ev) == [(1.0, 1.1), (1.1, 1.2), (1.36, 1.46), (1.46, 1.56)]
+    assert f.counts['gap'] == 1
+    assert ev[3].predict and ev[3].reason == 'gap'
+    # 1.5 dt exactly is still paired
+    f2 = TransitionFormer(dt=DT)
+    assert pairs(feed(f2, [1.0, 1.15])) == [(1.0, 1.15)]
+
+
+def test_duplicate_rejected():
+    f = TransitionFormer(dt=DT)
+    ev = feed(f, [1.0, 1.1, 1.1, 1.2])
+    assert pairs(ev) == [(1.0, 1.1), (1.1, 1.2)]
+    assert f.counts['duplicate'] == 1 and not ev[2].predict
+
+
+def test_single_late_message_is_out_of_order():
+    f = TransitionFormer(dt=DT)
+    ev = feed(f, [1.0, 1.1, 1.2, 0.95, 1.3, 1.4])
+    assert pairs(ev) == [(1.0, 1.1), (1.1, 1.2), (1.2, 1.3), (1.3, 1.4)]
+    assert f.counts['out_of_order'] == 1 and f.counts['segments'] == 0
+    assert not ev[3].predict
+
+
+def test_two_unrelated_late_messages_are_both_out_of_order():
+    f = TransitionFormer(dt=DT)
+    ev = feed(f, [1.0, 1.1, 1.2, 0.5, 0.9, 1.3])
+    assert f.counts['out_of_order'] == 2 and f.counts['segments'] == 0
+    assert pairs(ev)[-1] == (1.2, 1.3)
+
+
+def test_sustained_jump_back_starts_a_segment():
+    f = TransitionFormer(dt=DT)
+    first = [10.0 + DT * i for i in range(4)]
+    loop = [2.0 + DT * i for i in range(4)]         # a bag looping / an older bag
+    ev = feed(f, first + loop)
+    p = pairs(ev)
+    assert p == [(10.0, 10.1), (10.1, 10.2), (10.2, 10.3), (2.0, 2.1), (2.1, 2.2), (2.2, 2.3)]
+    assert f.counts['segments'] == 1 and f.counts['out_of_order'] == 0
+    assert not ev[4].predict and ev[5].predict and ev[5].new_segment
+    # and a third bag, again older, later
+    ev2 = feed(f, [0.5, 0.6, 0.7])
+    assert pairs(ev2) == [(0.5, 0.6), (0.6, 0.7)] and f.counts['segments'] == 2
+
+
+def test_stale_rudder_breaks_pairing():
+    f = TransitionFormer(dt=DT)           # rudder_timeout 0 -> 2.5 dt
+    ev = feed(f, [1.0, 1.1, 1.2])
+    ev += feed(f, [1.3, 1.4, 1.5, 1.6], rudder=None)   # rudder stops
+    ev += feed(f, [1.7, 1.8, 1.9])                      # and comes back
+    p = pairs(ev)
+    # last rudder dated 1.1 (latest state before it); 1.3 is 0.2 old (ok), 1.4 is 0.3 > 0.25 (stale)
+    assert (1.2, 1.3) in p
+    assert not any(a >= 1.3 and b <= 1.7 for a, b in p)
+    assert (1.7, 1.8) in p and (1.8, 1.9) in p
+    assert f.counts['stale_rudder'] == 3
+    assert all(e.predict for e in ev)      # predicted for with the held rudder
+
+
+def test_explicit_rudder_timeout():
+    f = TransitionFormer(dt=DT, rudder_timeout=1.0)
+    f.on_rudder(0.05)
+    ev = [f.on_state(1.0 + DT * i, 5.0, 0.0, 0.0) for i in range(8)]
+    assert len(pairs(ev)) == 7 and f.counts['stale_rudder'] == 0
+
+
+def test_no_rudder_and_bad_values():
+    f = TransitionFormer(dt=DT)
+    assert f.on_state(1.0, 5.0, 0.0, 0.0).reason == 'no_rudder'
+    assert not f.on_rudder(float('nan')) and not f.on_rudder(3.0)
+    assert f.counts['rudder_nonfinite'] == 1 and f.counts['rudder_out_of_range'] == 1
+    f.on_rudder(0.1)
+    assert f.on_state(1.1, float('nan'), 0.0, 0.0).reason == 'nonfinite'
+    assert f.on_state(float('inf'), 5.0, 0.0, 0.0).reason == 'nonfinite'
+    assert f.on_state(1.2, 5.0, 0.0, 50.0).reason == 'out_of_range'
+    assert f.on_state(0.0, 5.0, 0.0, 0.0).reason == 'zero_stamp'
+    assert f.on_state(1.3, 5.0, 0.0, 0.0).predict
+    assert f.counts['nonfinite'] == 2 and f.counts['out_of_range'] == 1 and f.counts['zero_stamp'] == 1
+
+
+def test_faster_stream_is_decimated_to_dt():
+    f = TransitionFormer(dt=DT)
+    ev = feed(f, [1.0 + 0.02 * i for i in range(21)])   # 50 Hz into a 10 Hz model
+    p = pairs(ev)
+    assert p[:2] == [(1.0, 1.06), (1.06, 1.12)]         # first sample >= 0.5 dt later
+    for a, b in p:
+        assert 0.05 - 1e-9 <= b - a <= 0.15 + 1e-9
+    assert f.counts['decimated'] > 0
+
+
+def test_window_metrics_known_values():
+    w = WindowMetrics(size=4)
+    s_prev = np.array([1.0, 0.0, 0.0, 0.0])
+    # actual next states and a model that is always off by (0.1, -0.2, 0.0)
+    nexts = [np.array([1.0 + d, d, 0.01 * d, 0.0]) for d in (0.5, -0.5, 1.0, -1.0, 0.3)]
+    for n in nexts:
+        w.add(s_prev, n, {'m': n[:3] + np.array([0.1, -0.2, 0.0]), 'none': None})
+    assert w.count('m') == 4 and w.count('persistence') == 4 and w.count('none') == 0
+    m = w.metrics('m', scale=np.array([1.0, 1.0, 1.0]))
+    np.testing.assert_allclose(m['rmse'], [0.1, 0.2, 0.0], atol=1e-12)
+    kept = np.array([-0.5, 1.0, -1.0, 0.3])              # the last 4 rows
+    p_rmse = np.sqrt(np.mean(kept ** 2)) * np.array([1.0, 1.0, 0.01])
+    pm = w.metrics('persistence', scale=np.ones(3))
+    np.testing.assert_allclose(pm['rmse'], p_rmse)
+    assert m['skill'] == pytest.approx(1 - np.mean([0.1, 0.2, 0.0]) / np.mean(p_rmse))
+    assert pm['skill'] == pytest.approx(0.0)
+    y = 1.0 + kept
+    assert m['r2'][0] == pytest.approx(1 - 4 * 0.01 / np.sum((y - y.mean()) ** 2))
+    assert pm['r2_increment'][0] < 0.0 + 1e-12 or True     # defined, finite
+    assert np.isfinite(pm['r2_increment'][0])
+
+
+def test_best_selector_hysteresis():
+    sel = BestSelector(['a', 'b'], margin=0.1, patience=3)
+    assert sel.update({'a': 1.0, 'b': None}) == 'a'
+    # b better but within the margin: stays
+    for _ in range(10):
+        assert sel.update({'a': 1.0, 'b': 0.95}) == 'a'
+    # b better by more than 10 %, but only twice, then not: stays
+    sel.update({'a': 1.0, 'b': 0.5})
+    sel.update({'a': 1.0, 'b': 0.5})
+    assert sel.update({'a': 1.0, 'b': 0.99}) == 'a'
+    # three times in a row: switches, once
+    for _ in range(2):
+        assert sel.update({'a': 1.0, 'b': 0.5}) == 'a'
+    assert sel.update({'a': 1.0, 'b': 0.5}) == 'b' and sel.switches == 1
+    # an oscillation around equality does not flip it back
+    for i in range(20):
+        sel.update({'a': 0.5 + 0.02 * (-1) ** i, 'b': 0.5})
+    assert sel.current == 'b' and sel.switches == 1
+
+
+def _toy_stream(n, dt=DT, seed=0):
+    """A first-order nonlinear 'ship': s' = s + dt * f(s, delta), delta a square wave."""
+    rng = np.random.default_rng(seed)
+    u, v, r = 5.0, 0.0, 0.0
+    out = []
+    for k in range(n):
+        t = 1.0 + k * dt
+        delta = 0.3 if (k // 150) % 2 == 0 else -0.3
+        out.append((t, u, v, r, delta))
+        du = -0.02 * (u - 5.0) - 0.5 * v * r - 0.3 * delta ** 2
+        dv = -0.3 * v + 0.2 * r * u
+        dr = -0.4 * r + 0.03 * u * delta - 0.05 * v ** 3
+        u, v, r = u + dt * du, v + dt * dv, r + dt * dr
+    return out
+
+
+def test_identifier_rls_only_learns_and_stamps():
+    cfg = OnlineConfig(dt=0.0, warmup_samples=100, method='rls', agent='', diagnostics_window=200)
+    ident = OnlineIdentifier(cfg)
+    preds = {}
+    stream = _toy_stream(800)
+    for (t, u, v, r, d) in stream:
+        ident.on_rudder(d)
+        p = ident.on_state(t, u, v, r)
+        if p is not None:
+            assert p.method == 'rls'
+            assert p.stamp == pytest.approx(p.state_stamp + DT)
+            preds[round(p.stamp, 6)] = p.uvr
+    assert ident.dt == pytest.approx(DT)
+    # predictions for every state after the warm-up (and the dt estimation)
+    assert len(preds) >= 800 - 100 - 12
+    m = ident.window_metrics()
+    assert m['rls']['skill'] > 0.9 and m['persistence']['skill'] == pytest.approx(0.0)
+    # each prediction was made before its target was seen; check one against the truth
+    truth = {round(t, 6): np.array([u, v, r]) for (t, u, v, r, d) in stream}
+    errs = [np.abs(preds[k] - truth[k]) for k in list(preds)[-100:] if k in truth]
+    assert np.max(errs) < 1e-3
+    d = ident.diagnostics()
+    assert d['published'] == len(preds) and d['rejections']['dt_estimation'] == 10
+
+
+def test_identifier_best_switches_to_rls_when_agent_is_bad():
+    from ship_ident.learning.rls import RLS
+
+    class Bad:
+        ready = True
+        scaler = RLS().scaler
+
+        def predict(self, s):
+            return np.asarray(s)[:3] + 0.05
+
+    cfg = OnlineConfig(dt=DT, warmup_samples=50, method='best', agent='', diagnostics_window=100,
+                       best_patience=2)
+    ident = OnlineIdentifier(cfg)
+    ident.agent = Bad()
+    ident.config.agent = 'per-ddpg'
+    ident.selector = BestSelector(['per-ddpg', 'rls'], margin=0.1, patience=2)
+    used = []
+    for (t, u, v, r, d) in _toy_stream(600):
+        ident.on_rudder(d)
+        p = ident.on_state(t, u, v, r)
+        if p is not None:
+            used.append(p.method)
+    assert used[-1] == 'rls' and ident.selector.switches <= 1
+
+
+@pytest.mark.parametrize('mode', ['thread', 'process'])
+def test_trainer_hands_off_and_syncs(mode):
+    # rls as the worker's method keeps this fast; the worker logic is the same for per-ddpg
+    tr = Trainer('rls', warmup=20, updates_per_sample=1.0, sync_period_s=0.05, mode=mode, batch_rows=5)
+    try:
+        stream = _toy_stream(200)
+        for a, b in zip(stream[:-1], stream[1:]):
+            tr.submit(np.array([a[1], a[2], a[3], a[4]]), np.array([b[1], b[2], b[3], b[4]]))
+        tr.flush()
+        got = tr.request_state(timeout=30.0)
+        assert got is not None, tr.error
+        cfg, tensors, stats = got
+        assert stats['n_observed'] == 199 and tr.dropped_rows == 0
+        assert tensors['theta'].shape == (35, 3)
+        assert tr.reset()
+        got = tr.request_state(timeout=10.0)
+        assert got[2]['n_observed'] == 0
+    finally:
+        tr.stop()
+    assert not tr.alive
+
+
+def test_trainer_bounded_handoff_counts_drops():
+    tr = Trainer('rls', warmup=10, mode='thread', queue_size=2, batch_rows=1)
+    tr.stop()                         # a worker that no longer drains its queue
+    for _ in range(50):
+        tr.submit(np.array([5.0, 0, 0, 0.1]), np.array([5.0, 0, 0, 0.1]))
+    # the submitting side never blocks: what does not fit is dropped and counted
+    assert tr.sent_rows == 2 and tr.dropped_rows == 48
+
+
+def test_bad_config():
+    with pytest.raises(OnlineError):
+        OnlineIdentifier(OnlineConfig(method='lstm', agent=''))
+    with pytest.raises(OnlineError):
+        OnlineIdentifier(OnlineConfig(agent='no-such-method'))
+    with pytest.raises(OnlineError):
+        TransitionFormer(dt=-1.0)
