@@ -70,7 +70,19 @@ def _monomial_exponents(n_vars: int, degree: int) -> List[Tuple[int, ...]]:
     return out
 
 
-_MONOMIALS: Dict[Tuple[int, int], List[Tuple[int, ...]]] = {}
+_MONOMIALS: Dict[Tuple[int, int], list] = {}
+
+
+def _monomial_plan(n_vars: int, degree: int):
+    """Per degree d ≥ 1: (parent column indices within degree d-1, variable indices)."""
+    mons = _monomial_exponents(n_vars, degree)
+    plan = []
+    prev = [()]
+    for d in range(1, degree + 1):
+        cur = [m for m in mons if len(m) == d]
+        plan.append((np.array([prev.index(m[:-1]) for m in cur]), np.array([m[-1] for m in cur])))
+        prev = cur
+    return plan
 
 
 def poly_feature_names(names: Sequence[str] = ('u', 'v', 'r', 'delta'), degree: int = 3) -> List[str]:
@@ -89,16 +101,15 @@ def poly_features(X_norm, degree: int = 3) -> np.ndarray:
     single = X.ndim == 1
     X2 = X.reshape(1, -1) if single else X
     key = (X2.shape[1], int(degree))
-    mons = _MONOMIALS.get(key)
-    if mons is None:
-        mons = _MONOMIALS[key] = _monomial_exponents(*key)
-    cols = np.empty((X2.shape[0], len(mons)))
-    cols[:, 0] = 1.0
-    # build degree by degree, reusing the lower-degree products
-    index = {(): 0}
-    for j, m in enumerate(mons[1:], start=1):
-        cols[:, j] = cols[:, index[m[:-1]]] * X2[:, m[-1]]
-        index[m] = j
+    plan = _MONOMIALS.get(key)
+    if plan is None:
+        plan = _MONOMIALS[key] = _monomial_plan(*key)
+    blocks = [np.ones((X2.shape[0], 1))]
+    prev = blocks[0]
+    for parents, var in plan:   # degree by degree, reusing the lower-degree products
+        prev = prev[:, parents] * X2[:, var]
+        blocks.append(prev)
+    cols = np.concatenate(blocks, axis=1)
     return cols[0] if single else cols
 
 
