@@ -1,12 +1,81 @@
-"""``ship-ident evaluate``: not implemented yet."""
-import sys
+"""``ship-ident evaluate``: evaluation indexes of a saved model on CSV files.
+
+Example::
+
+    ship-ident evaluate --model models/poly3 --data zigzag20.csv --from-fraction 0.714 \\
+        --json results/poly3_val.json --predictions results/poly3_val.csv
+
+evaluates the samples from ``--from-fraction`` of each file to its end (the paper's validation
+split when it equals the training fraction), prints a short table and writes the JSON of
+:func:`ship_ident.evaluation.evaluate`: ``one_step.rmse/r2/r2_increment.{u,v,r,mean}``,
+``persistence.rmse``, ``skill``, ``free_run.rmse``, ``free_run.heading_error_deg``, ``p_time_s``,
+``t_time_s`` (from the model's metadata) and ``n_samples``, all in units normalised by the model's
+training MaxAbs scaler. ``--predictions`` writes the one-step predictions per sample (full
+precision): ``file,index,t,u,v,r,delta,u_next,v_next,r_next,u_pred,v_pred,r_pred`` in SI units.
+"""
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+
+from ship_ident.data import DataError, atomic_write_bytes, read_csv
+
+PREDICTION_COLUMNS = ('file', 'index', 't', 'u', 'v', 'r', 'delta', 'u_next', 'v_next', 'r_next',
+                      'u_pred', 'v_pred', 'r_pred')
 
 
 def register(sub):
-    p = sub.add_parser('evaluate', help='(not implemented yet)')
+    p = sub.add_parser(
+        'evaluate', help='evaluate a saved model on CSV files (RMSE, R², skill, free run, P-time)',
+        description='Evaluate a model directory on the samples from --from-fraction of each CSV file '
+                    'to its end; print a table, optionally write JSON and per-sample predictions.')
+    p.add_argument('--model', required=True, metavar='MODEL_DIR', help='model directory (ship-ident train --out)')
+    p.add_argument('--data', nargs='+', required=True, metavar='CSV', help='CSV file(s) to evaluate on')
+    p.add_argument('--from-fraction', type=float, default=0.0, metavar='F',
+                   help='evaluate from this fraction of each file to its end (default: 0, the whole file)')
+    p.add_argument('--json', default=None, metavar='OUT.json', help='write the results as JSON')
+    p.add_argument('--predictions', default=None, metavar='OUT.csv',
+                   help='write the per-sample one-step predictions as CSV')
+    p.add_argument('--ship', default=None, help='refuse a model trained on another ship')
+    p.add_argument('--no-free-run', action='store_true', help='skip the free-run simulation')
     p.set_defaults(func=run)
 
 
+def predictions_csv(method, trajs, from_fraction: float) -> bytes:
+    from ship_ident.evaluation import one_step_predictions
+    rows = []
+    for i, tr in enumerate(trajs):
+        p = one_step_predictions(method, tr, from_fraction)
+        n = p['index'].size
+        rows.append(np.column_stack([np.full(n, i), p['index'], p['t'], p['state'], p['next'], p['pred']]))
+    arr = np.concatenate(rows) if rows else np.zeros((0, len(PREDICTION_COLUMNS)))
+    buf = io.StringIO()
+    fmt = ['%d', '%d'] + ['%.17g'] * (len(PREDICTION_COLUMNS) - 2)
+    np.savetxt(buf, arr, delimiter=',', header=','.join(PREDICTION_COLUMNS), comments='', fmt=fmt)
+    return buf.getvalue().encode()
+
+
 def run(args):
-    print('ship-ident evaluate: not implemented yet', file=sys.stderr)
-    return 3
+    from ship_ident.commands.train import common_dt
+    from ship_ident.evaluation import evaluate, format_table
+    from ship_ident.model_io import load_model
+
+    if not (0.0 <= args.from_fraction < 1.0):
+        raise DataError(f'--from-fraction must be in [0, 1), got {args.from_fraction}')
+    trajs = [read_csv(p) for p in args.data]
+    dt = common_dt(trajs)
+    method, meta = load_model(args.model, expect_dt=dt, expect_ship=args.ship)
+    res = evaluate(method, trajs, args.from_fraction, t_time_s=meta.get('t_time_s'),
+                   do_free_run=not args.no_free_run)
+    res['model'] = {'dir': args.model, 'method': meta.get('method'), 'ship': meta.get('ship'),
+                    'training_data': [d.get('file') for d in meta.get('training_data', []) if isinstance(d, dict)]}
+    print(format_table(res))
+    if args.json:
+        atomic_write_bytes(args.json, (json.dumps(res, indent=2, allow_nan=False) + '\n').encode())
+        print(f'wrote {args.json}')
+    if args.predictions:
+        atomic_write_bytes(args.predictions, predictions_csv(method, trajs, args.from_fraction))
+        print(f'wrote {args.predictions}')
+    return 0
