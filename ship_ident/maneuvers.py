@@ -108,16 +108,23 @@ def _seed(seed):
 
 # -------------------------------------------------------------------------------- rudder logic
 class _Zigzag:
+    """Rudder ±angle, reversed when the heading passes ±heading from psi0 (event = the check)."""
+
     def __init__(self, angle, heading, psi0):
         self.sign = 1.0 if angle > 0 else -1.0
         self.angle = abs(angle)
         self.heading = abs(heading)
         self.psi0 = psi0
 
+    def event(self, t, state):
+        return self.sign * (state[IPSI] - self.psi0) - self.heading
+
+    def switch(self, t, state):
+        self.sign = -self.sign
+
     def __call__(self, t, state):
-        dpsi = state[IPSI] - self.psi0
-        if self.sign * dpsi >= self.heading:
-            self.sign = -self.sign
+        if self.event(t, state) >= 0.0:
+            self.switch(t, state)
         return self.sign * self.angle
 
 
@@ -130,18 +137,26 @@ class _Turning:
 
 
 class _RandomSteps:
+    """Levels uniform in [-angle, angle], each held for a time uniform in ``hold`` (s)."""
+
     def __init__(self, angle, hold, rng):
         self.angle = abs(angle)
         self.hold = hold
         self.rng = rng
-        self.t_next = -math.inf
+        self.t_next = 0.0
         self.level = 0.0
+        self.switch(0.0, None)
+
+    def event(self, t, state):
+        return t - self.t_next
+
+    def switch(self, t, state):
+        self.level = float(self.rng.uniform(-self.angle, self.angle))
+        self.t_next += float(self.rng.uniform(*self.hold))
 
     def __call__(self, t, state):
-        while t >= self.t_next - 1e-9:
-            start = max(self.t_next, 0.0)
-            self.level = float(self.rng.uniform(-self.angle, self.angle))
-            self.t_next = start + float(self.rng.uniform(*self.hold))
+        while t >= self.t_next:     # only if an event was stepped over (never with the Simulator)
+            self.switch(t, state)
         return self.level
 
 

@@ -39,25 +39,48 @@ def test_turning_summary_and_noise(tmp_path):
     assert np.allclose(traj.to_array(), ref.to_array(), rtol=1e-8, atol=1e-9)
 
 
-@pytest.mark.parametrize('args, match', [
-    (('--angle', '55'), 'rudder limit'),
-    (('--rate', '0'), 'rate_hz'),
-    (('--duration', '-5'), 'duration_s'),
-])
-def test_bad_arguments_exit_2(tmp_path, args, match):
-    p = _run(*args, '--out', str(tmp_path / 'x.csv'))
+def test_bad_argument_exit_2(tmp_path):
+    p = _run('--angle', '55', '--out', str(tmp_path / 'x.csv'))
     assert p.returncode == 2
-    assert p.stderr.startswith('ship-ident simulate: error:') and match in p.stderr
+    assert p.stderr.startswith('ship-ident simulate: error:') and 'rudder limit' in p.stderr
     assert not (tmp_path / 'x.csv').exists()
 
 
-def test_unknown_choice_is_usage_error(tmp_path):
-    p = _run('--ship', 'titanic', '--out', str(tmp_path / 'x.csv'))
-    assert p.returncode == 2 and 'invalid choice' in p.stderr
+# the remaining error paths in-process (a subprocess costs seconds of imports each)
+@pytest.mark.parametrize('args, match', [
+    (('--rate', '0'), 'rate_hz'),
+    (('--duration', '-5'), 'duration_s'),
+    (('--ship', 'usv', '--angle', '36'), 'rudder limit of ±35'),
+    (('--maneuver', 'random', '--angle', '0'), 'non-zero'),
+])
+def test_bad_arguments_in_process(tmp_path, capsys, args, match):
+    from ship_ident.cli import main
+    assert main(['simulate', *args, '--out', str(tmp_path / 'x.csv')]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('ship-ident simulate: error:') and match in err
+    assert not (tmp_path / 'x.csv').exists()
 
 
-def test_unwritable_output(tmp_path):
+def test_unknown_choice_is_usage_error(tmp_path, capsys):
+    from ship_ident.cli import main
+    with pytest.raises(SystemExit) as exc:
+        main(['simulate', '--ship', 'titanic', '--out', str(tmp_path / 'x.csv')])
+    assert exc.value.code == 2 and 'invalid choice' in capsys.readouterr().err
+
+
+def test_unwritable_output(tmp_path, capsys):
+    from ship_ident.cli import main
     blocker = tmp_path / 'file'
     blocker.write_text('x')
-    p = _run('--duration', '10', '--out', str(blocker / 'sub' / 'x.csv'))
-    assert p.returncode == 2 and 'cannot write' in p.stderr
+    assert main(['simulate', '--duration', '10', '--out', str(blocker / 'sub' / 'x.csv')]) == 2
+    assert 'cannot write' in capsys.readouterr().err
+
+
+def test_usv_random_in_process(tmp_path, capsys):
+    from ship_ident.cli import main
+    out = tmp_path / 'usv.csv'
+    assert main(['simulate', '--ship', 'usv', '--maneuver', 'random', '--angle', '25', '--rate', '20',
+                 '--duration', '60', '--seed', '2', '--out', str(out)]) == 0
+    assert '1201 samples' in capsys.readouterr().out
+    traj = read_csv(out)
+    assert np.max(np.abs(traj.delta)) <= np.radians(25) + 1e-9 and np.ptp(traj.delta) > np.radians(5)

@@ -5,16 +5,17 @@
 ``n = ceil(dt / max_step)`` equal RK4 steps (classical RK4, e.g. Hairer, Nørsett & Wanner 1993,
 *Solving Ordinary Differential Equations I*, §II.1). The rudder command is held over each sub-step;
 it may be a number (held over the whole interval) or a callable ``policy(t, state) -> command``
-evaluated at the start of every sub-step, so that a maneuver's switching logic (a zigzag's heading
-check) acts at the integration step and not at the output sample rate.
+evaluated at the start of every sub-step. A policy may also define ``event(t, state) -> float``
+(negative until its next switch) and ``switch(t, state)``: when the event function turns
+non-negative inside a sub-step, the switching instant is located (regula falsi on the RK4 step) and
+the sub-step is split there, so that a zigzag's rudder reversal or a random step happens at its exact
+time, independent of the sub-step and of the output sample rate.
 
 The models implement ``rates(state, delta_cmd)`` on plain Python floats (tuples), which is several
 times faster than small numpy arrays; models that only provide ``derivatives()`` work too.
 
-Accuracy (measured, see ``docs/simulators.md`` and ``test/dynamics/``): the Mariner 20°/20°
-zigzag with 0.05 s sub-steps stays within 0.2° of heading of a 0.005 s integration over 700 s. The
-error is dominated by the zigzag's switching instant being quantised to the sub-step (the rudder
-servo's rate limit and the reversal are the only non-smooth terms), not by the RK4 truncation.
+Accuracy: measured against converged runs in ``docs/simulators.md`` and checked by
+``test/dynamics/test_integrator.py``.
 """
 from __future__ import annotations
 
@@ -56,7 +57,7 @@ class Simulator:
     """Advance a ship model's full state by fixed output intervals with RK4 sub-steps.
 
     ``max_step`` (s) defaults to the model's ``max_step`` attribute (0.05 s for the Mariner,
-    0.01 s for the USV). ``state`` defaults to the model's straight-ahead initial state.
+    0.02 s for the USV). ``state`` defaults to the model's straight-ahead initial state.
     """
 
     def __init__(self, model: ShipModel, state: Sequence[float] | None = None,
@@ -76,6 +77,38 @@ class Simulator:
         self.state = self._check(tuple(float(v) for v in state))
         self.t = float(t0)
         self.last_command = 0.0
+
+    def _switch_inside(self, state, cmd, t, h, policy, event):
+        """The policy switches inside this sub-step: locate the instant (regula falsi, Illinois
+        variant, on the event function along the RK4 step), integrate up to it with the old
+        command, switch, and integrate the rest of the sub-step with the new one."""
+        f = self._f
+        g0 = event(t, state)
+        lo, hi, glo, ghi = 0.0, 1.0, min(g0, 0.0), event(t + h, rk4_step(f, state, cmd, h))
+        theta = lo + (hi - lo) * glo / (glo - ghi) if glo != ghi else 0.0
+        side = 0
+        for _ in range(30):
+            mid = rk4_step(f, state, cmd, theta * h) if theta > 0.0 else state
+            gm = event(t + theta * h, mid)
+            if abs(gm) <= 1e-12 or hi - lo <= 1e-12:
+                break
+            if gm < 0.0:
+                lo, glo = theta, gm
+                if side == -1:
+                    ghi *= 0.5
+                side = -1
+            else:
+                hi, ghi = theta, gm
+                if side == 1:
+                    glo *= 0.5
+                side = 1
+            theta = lo + (hi - lo) * glo / (glo - ghi)
+        policy.switch(t + theta * h, mid)
+        cmd2 = float(policy(t + theta * h, mid))
+        if not math.isfinite(cmd2):
+            raise DynamicsError(f'rudder command is not finite: {cmd2!r}')
+        rest = (1.0 - theta) * h
+        return (rk4_step(f, mid, cmd2, rest) if rest > 0.0 else mid), cmd2
 
     @staticmethod
     def _check(state: tuple) -> tuple:
@@ -99,12 +132,17 @@ class Simulator:
         cmd = None if policy else float(delta_cmd)
         if cmd is not None and not math.isfinite(cmd):
             raise DynamicsError(f'rudder command is not finite: {delta_cmd!r}')
+        event = getattr(policy, 'event', None)
         for i in range(n):
+            t = t0 + i * h
             if policy is not None:
-                cmd = float(policy(t0 + i * h, state))
+                cmd = float(policy(t, state))
                 if not math.isfinite(cmd):
                     raise DynamicsError(f'rudder command is not finite: {cmd!r}')
-            state = rk4_step(f, state, cmd, h)
+            new = rk4_step(f, state, cmd, h)
+            if event is not None and event(t + h, new) >= 0.0:
+                new, cmd = self._switch_inside(state, cmd, t, h, policy, event)
+            state = new
         self.last_command = cmd
         self.state = self._check(state)
         self.t = t0 + dt
