@@ -167,7 +167,14 @@ def _describe(exc: BaseException) -> str:
 # What the libraries raise on damaged input (rosbags, mcap, sqlite3, struct, zstd/lz4, yaml).
 def _corrupt_errors():
     errs = [struct.error, EOFError, OSError, ValueError, KeyError, IndexError, TypeError,
-            AssertionError, sqlite3.Error, UnicodeDecodeError, RuntimeError, AttributeError]
+            AssertionError, sqlite3.Error, UnicodeDecodeError, RuntimeError, AttributeError,
+            OverflowError, MemoryError, NotImplementedError, LookupError, ArithmeticError]
+    for mod, name in (('backports.zstd', 'ZstdError'), ('compression.zstd', 'ZstdError'),
+                      ('zstandard', 'ZstdError'), ('lz4.frame', 'LZ4FrameError')):
+        try:
+            errs.append(getattr(__import__(mod, fromlist=[name]), name))
+        except (ImportError, AttributeError):
+            pass
     try:
         from mcap.exceptions import McapError
         errs.append(McapError)
@@ -240,6 +247,10 @@ class RosbagsReader(BagReader):
     def open(self) -> None:
         from rosbags.highlevel import AnyReader
         from rosbags.typesys import Stores, get_typestore
+        if os.path.isdir(self.path):
+            for f in sorted(os.listdir(self.path)):
+                if f.endswith('.db3'):
+                    _check_sqlite(self.path, os.path.join(self.path, f))
         try:
             self._reader = AnyReader([Path(self.path)], default_typestore=get_typestore(Stores.ROS2_JAZZY))
             self._reader.open()
@@ -270,16 +281,22 @@ class RosbagsReader(BagReader):
         if not conns:
             return
         topic = '?'
+        expected = Counter()
+        for c in conns:
+            expected[c.topic] += int(c.msgcount)
+        seen = Counter()
         it = self._reader.messages(connections=conns)
         while True:
             try:
                 conn, ts, raw = next(it)
             except StopIteration:
+                _check_counts(self.path, expected, seen)
                 return
             except CORRUPT_ERRORS as exc:
-                raise BagReadError(f'{self.path}: truncated or corrupt bag: reading messages after '
-                                   f'{topic!r} failed ({_describe(exc)})') from None
+                raise BagReadError(f'{self.path}: truncated or corrupt bag: reading messages failed '
+                                   f'{_where(topic)} ({_describe(exc)})') from None
             topic = conn.topic
+            seen[topic] += 1
             try:
                 msg = self._reader.deserialize(raw, conn.msgtype)
             except CORRUPT_ERRORS as exc:
@@ -311,7 +328,7 @@ class McapFileReader(BagReader):
         except OSError as exc:
             raise BagReadError(f'{self.path}: cannot open: {exc.strerror or exc}') from None
         try:
-            reader = make_reader(self._f)
+            reader = make_reader(self._f, validate_crcs=True)
             reader.get_header()          # checks the magic
             summary = reader.get_summary()
             if summary is None:
@@ -339,6 +356,7 @@ class McapFileReader(BagReader):
             store.register(typs)
             self._typestore = store
             self._reader = reader
+            self._summary = summary
         except BagReadError:
             self.close()
             raise
@@ -361,17 +379,27 @@ class McapFileReader(BagReader):
         wanted = set(topics)
         it = self._reader.iter_messages(topics=list(wanted), log_time_order=True)
         topic = '?'
+        expected = Counter()
+        stats = self._summary.statistics
+        if stats is not None:
+            for cid, n in stats.channel_message_counts.items():
+                if cid in self._channels and self._channels[cid][0] in wanted:
+                    expected[self._channels[cid][0]] += int(n)
+        seen = Counter()
         while True:
             try:
                 schema, channel, message = next(it)
             except StopIteration:
+                if stats is not None:
+                    _check_counts(self.path, expected, seen)
                 return
             except CORRUPT_ERRORS as exc:
-                raise BagReadError(f'{self.path}: truncated or corrupt MCAP file: reading messages '
-                                   f'after {topic!r} failed ({_describe(exc)})') from None
+                raise BagReadError(f'{self.path}: truncated or corrupt MCAP file: reading messages failed '
+                                   f'{_where(topic)} ({_describe(exc)})') from None
             if channel.id not in self._channels:
                 continue
             topic, msgtype = self._channels[channel.id]
+            seen[topic] += 1
             try:
                 msg = self._typestore.deserialize_cdr(message.data, msgtype)
             except CORRUPT_ERRORS as exc:
@@ -379,6 +407,48 @@ class McapFileReader(BagReader):
                                    f'{message.log_time * 1e-9:.3f} s: cannot deserialize {msgtype} '
                                    f'({_describe(exc)})') from None
             yield BagMessage(topic, msgtype, int(message.log_time), msg)
+
+
+def _check_sqlite(bag: str, db: str) -> None:
+    """A truncated or damaged rosbag2 sqlite3 file: its header's page count against its size, and
+    SQLite's own ``PRAGMA quick_check`` (read-only)."""
+    try:
+        size = os.path.getsize(db)
+        with open(db, 'rb') as f:
+            head = f.read(100)
+    except OSError as exc:
+        raise BagReadError(f'{bag}: cannot read {os.path.basename(db)}: {exc.strerror or exc}') from None
+    if len(head) < 100 or not head.startswith(b'SQLite format 3\x00'):
+        raise BagReadError(f'{bag}: truncated or corrupt bag: {os.path.basename(db)} is not an SQLite database')
+    page = int.from_bytes(head[16:18], 'big')
+    page = 65536 if page == 1 else page
+    pages = int.from_bytes(head[28:32], 'big')
+    if pages and size < page * pages:
+        raise BagReadError(f'{bag}: truncated bag: {os.path.basename(db)} has {size} bytes, its header '
+                           f'says {page * pages} ({pages} pages of {page})')
+    try:
+        con = sqlite3.connect(f'file:{db}?mode=ro', uri=True)
+        try:
+            rows = con.execute('PRAGMA quick_check').fetchall()
+        finally:
+            con.close()
+    except sqlite3.Error as exc:
+        raise BagReadError(f'{bag}: truncated or corrupt bag: {os.path.basename(db)}: {exc}') from None
+    if rows != [('ok',)]:
+        raise BagReadError(f'{bag}: corrupt bag: {os.path.basename(db)} fails SQLite quick_check: '
+                           f'{"; ".join(str(r[0]) for r in rows[:3])}')
+
+
+def _where(topic: str) -> str:
+    return 'at the first message' if topic == '?' else f'after a message on {topic!r}'
+
+
+def _check_counts(path, expected: Counter, seen: Counter) -> None:
+    short = {t: (n, seen[t]) for t, n in expected.items() if seen[t] < n}
+    if short:
+        what = '; '.join(f'topic {t!r}: {got} of {n} messages' for t, (n, got) in sorted(short.items()))
+        raise BagReadError(f'{path}: truncated or corrupt bag: its index lists more messages than could '
+                           f'be read ({what})')
 
 
 def _normalize_msgtype(name: str) -> str:
