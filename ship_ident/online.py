@@ -430,44 +430,70 @@ class BestSelector:
 # =============================================================================================
 def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: dict, initial,
                   updates_per_sample: float, sync_period_s: float, burst: int, warmup: int,
-                  torch_threads: int):
-    """Body of the training worker (a process or a thread). Never raises: errors go to ``out_q``."""
+                  torch_threads: int, in_process: bool, parent_pid: int, idle_pause_s: float):
+    """Body of the training worker (a process or a thread). Never raises: errors go to ``out_q``.
+
+    The method fits its own normalisation on its first transitions (``per-ddpg``: its ``warmup``
+    hyperparameter, set to the node's ``warmup_samples``); this loop only starts calling ``update``
+    once ``warmup`` transitions were observed (at once when resuming from ``initial``).
+    With ``updates_per_sample`` = 0 it updates continuously while transitions keep coming (it pauses
+    when none arrived for ``idle_pause_s``), otherwise it spends that many updates per transition.
+    """
     try:
+        if in_process:
+            import signal
+            signal.signal(signal.SIGINT, signal.SIG_IGN)    # the parent decides when we stop
         try:
             import torch
             torch.set_num_threads(max(1, int(torch_threads)))
         except Exception:   # torch missing is fine for numpy methods
             pass
         from ship_ident.learning.base import make_method, method_class
+
+        def fresh():
+            return make_method(method_name, seed=seed, **hyperparameters)
+
         if initial is not None:
             cfg, tensors = initial
             method = method_class(method_name).from_state(cfg, tensors)
-            warm = True
         else:
-            method = make_method(method_name, seed=seed, **hyperparameters)
-            warm = False
-        warm_buf: List[np.ndarray] = []
+            method = fresh()
+        warm = initial is not None
         n_obs = 0
         n_updates = 0
         credit = 0.0
-        last_sync = time.monotonic()
+        last_sync = last_data = last_parent_check = time.monotonic()
         rate_t0, rate_n0 = last_sync, 0
         updates_per_s = 0.0
         stats: dict = {}
         dirty = initial is not None
         running = True
+        t_train = 0.0
 
-        def observe_rows(rows):
-            nonlocal n_obs
-            for row in rows:
-                method.observe(row[:4], row[4:])
-                n_obs += 1
+        def buffer_stats():
+            buf = getattr(method, 'buffer', None)
+            cap = getattr(getattr(method, 'hp', None), 'buffer_size', None)
+            out = {}
+            if buf is not None:
+                try:
+                    out['buffer_fill'] = int(len(buf))
+                except TypeError:
+                    pass
+            if cap is not None:
+                out['buffer_size'] = int(cap)
+            return out
 
         def send_state(reason):
             nonlocal dirty
-            cfg, tensors = method.get_state()
-            msg = ('state', reason, cfg, tensors, {**stats, 'n_observed': n_obs, 'n_updates': n_updates,
-                                                 'updates_per_s': updates_per_s})
+            try:
+                cfg, tensors = method.get_state()
+            except Exception as exc:      # not warmed up yet: nothing to send
+                if reason != 'periodic':
+                    out_q.put(('state', reason, None, None, {'error': str(exc)}), timeout=10.0)
+                return
+            msg = ('state', reason, cfg, tensors,
+                   {**stats, **buffer_stats(), 'n_observed': n_obs, 'n_updates': n_updates,
+                    'updates_per_s': updates_per_s, 'train_s': t_train})
             if reason == 'periodic':
                 try:
                     out_q.put_nowait(msg)
@@ -477,8 +503,20 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
                 out_q.put(msg, timeout=10.0)
             dirty = False
 
+        def can_update(now):
+            if not warm:
+                return False
+            if updates_per_sample == 0:
+                return now - last_data <= idle_pause_s
+            return credit >= 1.0
+
         while running:
-            block = not (warm and (updates_per_sample == 0 or credit >= 1.0))
+            now = time.monotonic()
+            if in_process and now - last_parent_check > 1.0:
+                last_parent_check = now
+                if os.getppid() != parent_pid:       # the node died without stopping us
+                    break
+            block = not can_update(now)
             try:
                 item = cmd_q.get(timeout=0.05) if block else cmd_q.get_nowait()
             except queue.Empty:
@@ -487,27 +525,21 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
                 kind = item[0]
                 if kind == 'data':
                     rows = item[1]
-                    if not warm:
-                        warm_buf.append(rows)
-                        if sum(len(b) for b in warm_buf) >= warmup:
-                            allrows = np.concatenate(warm_buf)
-                            warm_buf = []
-                            fix = getattr(method, 'fix_scaling', None)
-                            if callable(fix):
-                                fix(allrows[:, :4], allrows[:, 4:])
-                            elif not method.scaler.fitted:
-                                method.scaler.fit(np.concatenate([allrows[:, :4], allrows[:, 4:]]))
-                            observe_rows(allrows)
-                            credit += updates_per_sample * len(allrows)
-                            warm = True
-                    else:
-                        observe_rows(rows)
+                    for row in rows:
+                        method.observe(row[:4], row[4:])
+                    n_obs += len(rows)
+                    if len(rows):
+                        last_data = time.monotonic()
+                    if not warm and n_obs >= warmup:
+                        warm = True
+                        credit += updates_per_sample * n_obs
+                    elif warm:
                         credit += updates_per_sample * len(rows)
                 elif kind == 'sync':
                     send_state('sync')
                 elif kind == 'reset':
-                    method = make_method(method_name, seed=seed, **hyperparameters)
-                    warm, warm_buf, credit, n_obs, n_updates, stats = False, [], 0.0, 0, 0, {}
+                    method = fresh()
+                    warm, credit, n_obs, n_updates, stats, t_train = False, 0.0, 0, 0, {}, 0.0
                     try:
                         out_q.put(('reset_done',), timeout=10.0)
                     except queue.Full:
@@ -521,13 +553,18 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
                     item = None
             if not running:
                 break
-            if warm and (updates_per_sample == 0 or credit >= 1.0):
+            now = time.monotonic()
+            if can_update(now):
                 k = burst if updates_per_sample == 0 else int(min(burst, credit))
+                t0 = time.perf_counter()
                 st = method.update(k)
+                t_train += time.perf_counter() - t0
                 if isinstance(st, dict):
-                    stats = {key: val for key, val in st.items() if isinstance(val, (int, float, str, bool))}
+                    stats = {key: val for key, val in st.items()
+                             if isinstance(val, (int, float, str, bool)) or val is None}
                 n_updates += k
-                credit -= 0 if updates_per_sample == 0 else k
+                if updates_per_sample > 0:
+                    credit -= k
                 dirty = True
             now = time.monotonic()
             if now - rate_t0 >= 1.0:
@@ -556,7 +593,7 @@ class Trainer:
     def __init__(self, method_name: str, seed: int = 0, hyperparameters: Optional[dict] = None,
                  initial=None, updates_per_sample: float = 0.0, sync_period_s: float = 1.0, burst: int = 4,
                  warmup: int = 300, mode: str = 'process', queue_size: int = 64, batch_rows: int = 8,
-                 torch_threads: int = 1):
+                 torch_threads: int = 1, idle_pause_s: float = 5.0):
         if mode not in ('process', 'thread'):
             raise OnlineError(f'trainer mode must be process or thread, got {mode!r}')
         if updates_per_sample < 0:
@@ -570,7 +607,8 @@ class Trainer:
         self.error: Optional[str] = None
         self.last_stats: dict = {}
         args = (method_name, int(seed), dict(hyperparameters or {}), initial, float(updates_per_sample),
-                float(sync_period_s), int(burst), int(warmup), int(torch_threads))
+                float(sync_period_s), int(burst), int(warmup), int(torch_threads), mode == 'process', os.getpid(),
+                float(idle_pause_s))
         if mode == 'process':
             import multiprocessing as mp
             ctx = mp.get_context('spawn')
@@ -616,7 +654,7 @@ class Trainer:
                 break
             except (EOFError, OSError):
                 break
-            if msg[0] == 'state':
+            if msg[0] == 'state' and msg[2] is not None:
                 latest = msg
             elif msg[0] == 'error':
                 self.error = msg[1]
@@ -641,7 +679,7 @@ class Trainer:
             if msg[0] == 'state':
                 self.last_stats = msg[4]
                 if msg[1] == 'sync':
-                    return msg[2], msg[3], msg[4]
+                    return None if msg[2] is None else (msg[2], msg[3], msg[4])
             elif msg[0] == 'error':
                 self.error = msg[1]
                 return None
@@ -747,9 +785,14 @@ class OnlineIdentifier:
                     self.agent = self._agent_cls.from_state(*agent_initial)
                 except MethodError as exc:
                     raise OnlineError(f'{c.agent}: {exc}') from None
-            self.agent_status = 'starting'
+            self.agent_status = 'starting' if agent_initial is None else 'resumed'
+            hp = dict(c.agent_hyperparameters)
+            fields = getattr(getattr(self._agent_cls, 'defaults', None), '__dataclass_fields__', {})
+            if 'warmup' in fields:
+                hp.setdefault('warmup', c.warmup_samples)   # the agent fits its scaler on the same warm-up
+            self.agent_hyperparameters = hp
             if start_trainer:
-                self.trainer = Trainer(c.agent, seed=c.seed, hyperparameters=c.agent_hyperparameters,
+                self.trainer = Trainer(c.agent, seed=c.seed, hyperparameters=hp,
                                        initial=agent_initial, updates_per_sample=c.updates_per_sample,
                                        sync_period_s=c.sync_period_s, burst=c.update_burst,
                                        warmup=c.warmup_samples, mode=c.trainer_mode)
@@ -767,6 +810,7 @@ class OnlineIdentifier:
         self._eval_counter = 0
         self.last_published_method: Optional[str] = None
         self.agent_syncs = 0
+        self._agent_weights = None
         if self.resumed:
             for m in (self.agent, self.rls):
                 if m is not None and m.scaler.fitted:
@@ -849,8 +893,9 @@ class OnlineIdentifier:
         self.selector.update(scores)
 
     # -- housekeeping (call after publishing, or from a timer) --------------------------------
-    def poll_trainer(self, apply: bool = True) -> bool:
-        """Fetch the worker's latest weights; rebuild the predict-side agent. True if rebuilt."""
+    def poll_trainer(self) -> bool:
+        """Fetch the worker's latest weights and statistics (cheap); True if new weights wait to be
+        applied by :meth:`apply_agent_weights`. Also flushes the queued transitions."""
         if self.trainer is None:
             return False
         self.trainer.flush()
@@ -858,14 +903,26 @@ class OnlineIdentifier:
         if self.trainer.error:
             self.agent_status = f'error: {self.trainer.error}'
         if got is None:
-            if not self.trainer.alive and self.agent_status.startswith(('starting', 'training')):
+            if not self.trainer.alive and not self.agent_status.startswith('error'):
                 self.agent_status = 'error: training worker exited'
-            return False
+            return self._agent_weights is not None
         cfg, tensors, stats = got
         self.agent_stats = stats
-        if not apply:
+        self._agent_weights = (cfg, tensors)
+        return True
+
+    def apply_agent_weights(self) -> bool:
+        """Rebuild the predict-side agent from the last synced weights (a few ms for per-ddpg:
+        call it right after a publication, when the next state is furthest away)."""
+        w = self._agent_weights
+        if w is None:
             return False
-        self.agent = self._agent_cls.from_state(cfg, tensors)
+        self._agent_weights = None
+        try:
+            self.agent = self._agent_cls.from_state(*w)
+        except ShipIdentError as exc:
+            self.agent_status = f'error: cannot load the synced weights: {exc}'
+            return False
         self.agent_syncs += 1
         self.agent_status = 'training'
         return True
@@ -876,6 +933,7 @@ class OnlineIdentifier:
         self.rls = RLS(seed=self.config.seed, **self.config.rls_hyperparameters)
         self.agent = None
         self.agent_stats = {}
+        self._agent_weights = None
         if self.trainer is not None:
             self.trainer.reset()
             self.agent_status = 'starting'
