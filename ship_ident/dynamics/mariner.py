@@ -68,10 +68,9 @@ Xuvδ       93      Yuδ        556      Nuδ        −278
                    Y0uu       −4       N0uu       3
 =========  ======  =========  =======  =========  =======
 
-Measured with this implementation (``benchmarks/simulators.py``, ``test/dynamics/test_mariner.py``):
-20°/20° zigzag overshoots 7.8°/6.3°, 10°/10° 5.0°/4.5° (rounded; the exact figures are in
-``docs/simulators.md``), 30° starboard turn: tactical diameter ≈ 1049 m, advance ≈ 592 m,
-steady speed loss ≈ 21 %.
+Measured with this implementation (``benchmarks/simulators.py``, ``test/dynamics/test_mariner.py``,
+``docs/simulators.md``): 20°/20° zigzag overshoots 7.78°/6.31°, 10°/10° 4.93°/4.46°; 30° starboard
+turn: tactical diameter 1048.9 m, advance 591.4 m, steady speed loss 21.0 %.
 """
 from __future__ import annotations
 

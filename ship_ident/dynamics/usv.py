@@ -31,8 +31,8 @@ frame at the midship point (x_G = 0), state ``[u, v, r, x_n, y_e, psi, delta]``:
   used as the issue asks, as a documented first estimate.)
 * **Added mass in surge**: Söding's formula, Xu̇ = −m / (π sqrt(L³/∇) − 14) (Söding 1982, as in
   Fossen 2011 §7.1 / Brix 1993).
-* **Mass**: ∇ = C_B L B T with C_B = 0.45 (an assumed, typical value for a small hard-chine craft;
-  the paper gives none), ρ = 1025 kg/m³; Iz = m (0.25 L)² (radius of gyration 0.25 L, Fossen 2011
+* **Mass**: ∇ = C_B L B T with C_B = 0.40 (an assumed, typical value for a small hard-chine craft;
+  the paper gives none; m = 2975 kg), ρ = 1025 kg/m³; Iz = m (0.25 L)² (radius of gyration 0.25 L, Fossen 2011
   §7.1's default for ships).
 * **Cross-flow drag** (nonlinear sway/yaw damping, strip theory; Faltinsen 1990, Fossen 2011
   Eq. 6.80-6.81): Y_cf = −½ρ ∫ T C_d |v + x r| (v + x r) dx, N_cf = −½ρ ∫ T C_d x |v + x r|
@@ -40,23 +40,25 @@ frame at the midship point (x_G = 0), state ``[u, v, r, x_n, y_e, psi, delta]``:
   (1965) cross-flow drag curve at B/(2T) = 3.5 (Fossen 2011 Fig. 6.x, data of Leite et al. 1998).
 * **Resistance and thrust**: R(u) = ½ρ S_w C_T u|u| with wetted surface S_w = 1.7 L T + C_B L B
   (Mumford's / Denny's approximation) and C_T = (1 + k) C_F, C_F the ITTC-1957 friction line at the
-  test speed (Re = U L/ν, ν = 1.19e-6 m²/s) and form factor 1 + k = 1.5 (an assumed, typical value
-  for a small craft including residuary resistance). The propeller thrust X_P is held constant, equal
+  test speed (Re = U L/ν, ν = 1.19e-6 m²/s) and form factor 1 + k = 2.0 (an assumed value for a small
+  craft at Froude number 0.29, standing in for the residuary resistance as well). The propeller thrust X_P is held constant, equal
   to R(2.5 m/s): the craft runs straight at 2.5 m/s and slows down in turns.
 * **Rudder** (MMG standard method, Yasukawa & Yoshimura 2015, *J. Mar. Sci. Technol.* 20, 37-52,
   Eq. 33-40, with t_R = a_H = 0 and no propeller slipstream): normal force
   F_N = ½ρ A_R U_R² f_α sin α_R with the lift-slope of Fujii (Fujii & Tuda 1961)
   f_α = 6.13 Λ/(Λ + 2.25), Λ the rudder aspect ratio; effective angle of attack
   α_R = δ − atan2(−γ_R (v + x_R r), u) and U_R² = u² + γ_R² (v + x_R r)²; forces
-  X_R = −F_N sin δ, Y_R = −F_N cos δ, N_R = −x_R F_N cos δ. Rudder area A_R = 0.22 m²
-  (span 0.5 m × chord 0.44 m, about 8 % of L·T, a generous spade rudder for a slow craft),
-  Λ = 1.14 (geometric), x_R = −L/2, flow-straightening factor γ_R = 0.5 (MMG values for ships are
-  0.4-0.65). Our δ convention (positive turns to starboard) is MMG's.
+  X_R = −F_N sin δ, Y_R = −F_N cos δ, N_R = −x_R F_N cos δ. Rudder area A_R = 0.12 m²
+  (span 0.40 m × chord 0.30 m, about 4 % of L·T, a spade rudder), Λ = 1.33 (geometric),
+  x_R = −L/2, flow-straightening factor γ_R = 0.8 (assumed: MMG values for merchant ships are
+  0.4-0.65, a spade rudder behind a small transom sees less hull straightening). Our δ convention (positive turns to starboard) is MMG's.
 * **Steering machine**: ±35° (the IMO hard-over), 20°/s, first-order servo
   δ̇ = sat((δ_c − δ)/T_δ) with T_δ = 0.2 s (hydraulic steering of a small craft).
 
-Measured figures (``benchmarks/simulators.py``; ``docs/simulators.md``) are checked for plausibility
-by ``test/dynamics/test_usv.py``.
+The assumed values (C_B, 1 + k, rudder size, γ_R) were chosen once for a plausible small-craft
+behaviour, not fitted to the paper's boat. Measured (``benchmarks/simulators.py``,
+``docs/simulators.md``): 35° turn steady diameter 4.45 L, speed loss 44.6 %; 10°/10° zigzag
+overshoots 2.7°/2.9°, 15°/15° 4.6°/4.6°; checked for plausibility by ``test/dynamics/test_usv.py``.
 """
 from __future__ import annotations
 

@@ -36,7 +36,7 @@ def test_zigzag_20_heading_converged(zigzag20):
     fine = simulate('mariner', 'zigzag', 20.0, rate_hz=10.0, duration_s=700.0, max_step=0.005)
     err = np.degrees(np.max(np.abs(zigzag20.psi - fine.psi)))
     assert err < 2.0
-    assert err < 0.5   # in fact far better than the acceptance bound
+    assert err < 0.01   # in fact far better: switching instants are located exactly
 
 
 def test_turning_circle_30_starboard():
