@@ -426,7 +426,10 @@ def table_kvlcc2(ctx: Context) -> dict:
         rows[lab]['test_in_range'] = ti
         rows[lab]['test_beyond'] = to
         fr_in = [e['heading_error_deg'] for e in ti['free_run']['per_file']]
-        med = float(np.median(np.abs(fr_in))) if fr_in and all(e is not None for e in fr_in) else None
+        fin = [abs(e) for e in fr_in if e is not None]
+        med = f'{np.median(fin):.2f}' if fin else '—'
+        if len(fin) < len(fr_in):
+            med += f' ({len(fr_in) - len(fin)} div.)'
         out.append([lab, _mean(va['one_step'], 'rmse'), va['skill'], _mean(ti['one_step'], 'rmse'),
                     _mean(ti['one_step'], 'r2'), ti['skill'], _mean(ti['one_step'], 'r2_increment'), med,
                     None if to is None else _mean(to['one_step'], 'rmse'), None if to is None else to['skill'],
@@ -440,7 +443,8 @@ def table_kvlcc2(ctx: Context) -> dict:
                       f'"Beyond": {", ".join(f[17:-4] for f in HSVA_TEST_BEYOND)} (rudder beyond the training range).',
                       'u, v from the earth-fixed velocities rotated by ψ; r and δ as logged (δ sign flipped to ours). '
                       'Read from the shared data folder, never copied.',
-                      'Median |ψ err|: median over the test files of the free-run heading error at the end of each run.']}
+                      'Median |ψ err|: median over the test files of |free-run heading error| at the end of each run '
+                      '(66-210 s); "div.": runs where the free run diverged (left 100× the training range).']}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -531,6 +535,9 @@ def figures(ctx: Context) -> List[str]:
         axs[2].set_xlabel('t (s)')
         axs[0].legend(fontsize=7)
         axt.plot(tc.y, tc.x, 'k--', lw=1.0, label='truth')
+        span = max(np.ptp(tc.x), np.ptp(tc.y))   # keep the truth's circle readable: clip runaway free runs
+        axt.set_xlim(tc.y.min() - span, tc.y.max() + span)
+        axt.set_ylim(tc.x.min() - span, tc.x.max() + span)
         axt.set(xlabel='East y (m)', ylabel='North x (m)', title='trajectory (free run, Eq. 2)', aspect='equal')
         axt.grid(alpha=0.3)
         axt.legend(fontsize=7)

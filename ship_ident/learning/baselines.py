@@ -479,6 +479,16 @@ class _NeuralBase(Method):
     def ready(self):
         return bool(self.weights) and self.scaler.fitted
 
+    def fit(self, S, S_next, budget_s=None, callback=None):
+        """Train with torch on one thread (the machine is shared; the networks are small)."""
+        import torch
+        old = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._fit(S, S_next, budget_s=budget_s, callback=callback)
+        finally:
+            torch.set_num_threads(old)
+
     def _hp_int(self, k, lo=1):
         v = _hp(self.hp, k, self.defaults[k], int)
         if v < lo:
@@ -514,7 +524,7 @@ class MLP(_NeuralBase):
             h = act(h @ self.weights[f'W{i}'].T + self.weights[f'b{i}'])
         return h @ self.weights[f'W{n}'].T + self.weights[f'b{n}']
 
-    def fit(self, S, S_next, budget_s=None, callback=None):
+    def _fit(self, S, S_next, budget_s=None, callback=None):
         import torch
         S, Y = check_transitions(S, S_next)
         width, layers = self._hp_int('width'), self._hp_int('layers')
@@ -626,7 +636,7 @@ class LSTM(_NeuralBase):
         self.context_length = self._hp_int('context_length')
         self.hp['residual'] = bool(self.hp['residual'])
 
-    def fit(self, S, S_next, budget_s=None, callback=None):
+    def _fit(self, S, S_next, budget_s=None, callback=None):
         import torch
         S, Y = check_transitions(S, S_next)
         L, H = self.context_length, self._hp_int('hidden')
