@@ -28,8 +28,9 @@ the zigzag logic runs on the true heading.
 
 ζmax: :func:`simulate` takes it from the noiseless series it simulated (the paper's definition).
 A stream (:class:`ManeuverRun`) cannot see its whole series, so it takes ζmax from a reference run
-of the same ship, maneuver, angles, rate and seed over the ship's ``reference_duration_s`` (Mariner
-700 s, the paper's 7000 samples at 10 Hz; USV 120 s), computed once per process and cached. Both draw
+of the same ship, maneuver, angles, rate (at most 50 Hz) and seed over the ship's
+``reference_duration_s`` (Mariner 700 s, the paper's 7000 samples at 10 Hz; USV 120 s), computed
+once per process and cached. Both draw
 the noise from the same seeded generator in the same order, so a 700 s Mariner ``simulate`` equals
 the first 7001 samples of the stream, noise included.
 
@@ -59,6 +60,7 @@ NOISY_COLUMNS = ('u', 'v', 'r', 'delta')
 K_ZETA = {'u': 0.03, 'v': 0.25, 'r': 0.25, 'delta': 0.01}              # Zhu et al. 2023, Eq. 20
 _NOISY_INDEX = tuple(COLUMNS.index(c) for c in NOISY_COLUMNS)
 MAX_RATE_HZ = 1000.0
+REFERENCE_MAX_RATE_HZ = 50.0   # the noise reference run samples at min(rate, this)
 
 TurningCircle = namedtuple('TurningCircle',
                            'advance transfer tactical_diameter steady_diameter speed_loss direction')
@@ -221,7 +223,8 @@ class ManeuverRun:
         self._sigma = None
         if self._k0 > 0.0:
             zmax = _zeta_max if _zeta_max is not None else _reference_zeta_max(
-                self.ship, self.maneuver, self.angle_deg, self.heading_deg, self.rate_hz, self.seed)
+                self.ship, self.maneuver, self.angle_deg, self.heading_deg,
+                min(self.rate_hz, REFERENCE_MAX_RATE_HZ), self.seed)
             self._sigma = tuple(z * self._k0 * K_ZETA[c] for z, c in zip(zmax, NOISY_COLUMNS))
 
     @property
