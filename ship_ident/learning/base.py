@@ -75,6 +75,15 @@ class Method(ABC):
 
 METHODS: Dict[str, type] = {}
 
+# Where each method lives, so that listing names (the CLI's --method choices) imports nothing and
+# building one method imports only its own module (torch is imported only by the neural methods).
+METHOD_MODULES: Dict[str, str] = {
+    'persistence': 'baselines', 'arx': 'baselines', 'poly3': 'baselines', 'mlp': 'baselines',
+    'lstm': 'baselines',
+    'per-ddpg': 'per_ddpg', 'per-ddpg-faithful': 'per_ddpg', 'ddpg': 'per_ddpg',
+    'rls': 'rls',
+}
+
 
 def register(cls):
     """Class decorator: make ``cls`` available by its ``name``."""
@@ -85,27 +94,29 @@ def register(cls):
 
 
 def _load_all():
-    # importing the modules registers their methods
-    from ship_ident.learning import baselines, per_ddpg, rls  # noqa: F401
+    """Import every method module (registers all methods)."""
+    import importlib
+    for module in sorted(set(METHOD_MODULES.values())):
+        importlib.import_module(f'ship_ident.learning.{module}')
 
 
 def method_names():
-    _load_all()
-    return sorted(METHODS)
-
-
-def make_method(name: str, seed: int = 0, **hyperparameters) -> Method:
-    _load_all()
-    try:
-        cls = METHODS[name]
-    except KeyError:
-        raise MethodError(f'unknown method {name!r}; choose one of {", ".join(sorted(METHODS))}') from None
-    return cls(seed=seed, **hyperparameters)
+    """Names of every method, without importing any of them."""
+    return sorted(set(METHOD_MODULES) | set(METHODS))
 
 
 def method_class(name: str) -> type:
-    _load_all()
-    try:
-        return METHODS[name]
-    except KeyError:
-        raise MethodError(f'unknown method {name!r}; choose one of {", ".join(sorted(METHODS))}') from None
+    """The class of method ``name``, importing its module on first use."""
+    if name not in METHODS:
+        module = METHOD_MODULES.get(name)
+        if module is None:
+            raise MethodError(f'unknown method {name!r}; choose one of {", ".join(method_names())}')
+        import importlib
+        importlib.import_module(f'ship_ident.learning.{module}')
+        if name not in METHODS:
+            raise MethodError(f'method {name!r} is not registered by ship_ident.learning.{module}')
+    return METHODS[name]
+
+
+def make_method(name: str, seed: int = 0, **hyperparameters) -> Method:
+    return method_class(name)(seed=seed, **hyperparameters)
