@@ -69,7 +69,8 @@ class Hyperparameters:
     # --- optimiser: Lillicrap et al. 2015, section 7 (the paper defers to it) ---------------------
     lr_actor: float = 1e-4               # Adam, actor learning rate 1e-4
     lr_critic: float = 1e-3              # Adam, critic learning rate 1e-3
-    critic_weight_decay: float = 1e-2    # "For Q we included L2 weight decay of 1e-2"
+    critic_weight_decay: float = 0.0     # Lillicrap used L2 1e-2 on Q; the paper does not: with it the
+                                         # faithful agent diverges (val RMSE ~1.0 after 14 s, docs/learner.md)
     # --- exploration: Lillicrap et al. 2015, section 7; Zhu et al. Eq. 9 -------------------------
     exploration: str = 'ou'              # 'ou': Ornstein-Uhlenbeck (Uhlenbeck & Ornstein 1930); 'gaussian'
     ou_theta: float = 0.15               # Lillicrap: theta = 0.15
@@ -80,10 +81,12 @@ class Hyperparameters:
     per_alpha: float = 0.6               # proportional variant: alpha = 0.6
     per_beta0: float = 0.4               # proportional variant: beta0 = 0.4, annealed linearly to 1
     per_eps: float = 1e-6                # "small positive constant" (value not given; 1e-6 as OpenAI baselines)
+    per_normalise: str = 'buffer'        # w / max_j w_j over the whole 'buffer' (Schaul, Alg. 1) or the 'batch'
     # --- the MDP parameterisation ------------------------------------------------------------------
     # 'absolute': actor gives the normalised next state (the paper); 'residual': a = s + f(s);
     # 'scaled_residual': a = s + sigma_delta * f(s), critic sees f, reward in sigma_delta units (ours)
     parameterisation: str = 'absolute'
+    actor_is_weights: bool = False       # weight the actor's loss (Eq. 12) by the IS weights too (Eq. 12 does not)
     fresh_actions: bool = False          # redraw exploratory actions for sampled states at every update
     interaction: str = 'episodes'        # offline fit: 'episodes' sweeps the data in time order (the paper); 'replay_all'
     lr_schedule: str = 'constant'        # 'constant' (Lillicrap) or 'cosine' (Loshchilov & Hutter 2017)
@@ -116,10 +119,10 @@ OURS = dataclasses.replace(
     noise_final_fraction=0.1,
     lr_actor=1e-3,                       # finding 4: actor lr 1e-3
     lr_critic=1e-3,
-    critic_weight_decay=0.0,             # an L2 penalty biases Q of a reward that must be fitted to ~1e-2
     lr_schedule='cosine',                # finding 3
     lr_final_fraction=0.0,
     predict_with='target',               # finding 7; measured in docs/learner.md
+    per_normalise='batch',               # buffer-wide normalisation stalls learning; docs/learner.md
 )
 
 
@@ -182,7 +185,7 @@ class PerDdpg(Method):
         choices = {'actor_head': ('sigmoid_tanh', 'linear'), 'exploration': ('ou', 'gaussian'),
                    'parameterisation': ('absolute', 'residual', 'scaled_residual'),
                    'interaction': ('episodes', 'replay_all'), 'lr_schedule': ('constant', 'cosine'),
-                   'predict_with': ('online', 'target')}
+                   'predict_with': ('online', 'target'), 'per_normalise': ('buffer', 'batch')}
         for k, ok in choices.items():
             if getattr(hp, k) not in ok:
                 raise MethodError(f'{self.name}: {k} must be one of {", ".join(ok)}, got {getattr(hp, k)!r}')
@@ -268,7 +271,8 @@ class PerDdpg(Method):
         hp = self.hp
         try:
             self.buffer = make_replay(hp.per, hp.buffer_size, {'s': STATE_DIM, 'g': ACTION_DIM, 'a': ACTION_DIM, 'r': 1},
-                                      alpha=hp.per_alpha, beta0=hp.per_beta0, eps=hp.per_eps)
+                                      alpha=hp.per_alpha, beta0=hp.per_beta0, eps=hp.per_eps,
+                                      normalise=hp.per_normalise)
         except ReplayError as exc:
             raise MethodError(f'{self.name}: {exc}') from None
 
@@ -343,7 +347,8 @@ class PerDdpg(Method):
         self.opt_critic.step()
         buf.update_priorities(idx, td.detach().numpy())         # Eq. 15-b
         # actor: deterministic policy gradient (Eq. 12) through the updated critic
-        actor_loss = -self.critic(s, c_pi).mean()
+        q_pi = self.critic(s, c_pi)
+        actor_loss = -(torch.mean(w_t * q_pi) if hp.actor_is_weights else q_pi.mean())
         grads = torch.autograd.grad(actor_loss, self._actor_params)
         for p, gr in zip(self._actor_params, grads):
             p.grad = gr
@@ -356,6 +361,9 @@ class PerDdpg(Method):
         return float(loss.detach()), float(np.mean(r))
 
     def _threads(self):
+        # denormal floats (saturated sigmoid/tanh gradients) slow a CPU update from ~3.5 ms to ~20 ms;
+        # flush them to zero while training (a per-thread CPU flag; harmless at these magnitudes)
+        torch.set_flush_denormal(True)
         n = self.hp.num_threads
         if n is None:
             return None

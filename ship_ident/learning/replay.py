@@ -21,12 +21,19 @@ Prioritized replay, proportional variant (Schaul et al. 2016, section 3.3 and 3.
 * ``beta`` is annealed linearly from ``beta0`` to 1 by :func:`linear_beta`.
 
 Sampling is stratified: the total priority mass is cut into ``batch`` equal segments and one value
-is drawn uniformly in each (Schaul, Appendix B.2.1). The sum tree is a flat numpy array (leaves at
+is drawn uniformly in each (Schaul, Appendix B.2.1). Two backends give the same draws:
+``'cumsum'`` (a flat priority array, ``np.cumsum`` + ``searchsorted`` per draw: cheapest for small
+buffers such as the paper's 1000) and ``'tree'`` (a sum tree: the cost grows with log N instead of
+N); ``'auto'`` picks by capacity at the crossover measured by ``benchmarks/replay.py``
+(:data:`CUMSUM_MAX_CAPACITY`). The sum tree is a flat numpy array (leaves at
 ``[size2, size2 + capacity)`` with ``size2`` the next power of two); a batch descends the tree in
 ``log2(capacity)`` vectorised steps, and a priority update recomputes the parents of the touched
 leaves level by level (from the children, so no rounding drift accumulates). A min tree of the same
-shape gives ``min_j p_j`` for the weight normalisation. ``benchmarks/replay.py`` compares it with a
-full-buffer cumulative sum (``np.cumsum`` + ``searchsorted``) per draw; see ``docs/learner.md``.
+shape gives ``min_j p_j`` for the weight normalisation; see ``docs/learner.md`` for the timings.
+
+``normalise='batch'`` divides by the largest weight of the drawn batch instead of the buffer's
+(a common variant; with fresh exploratory actions the buffer-wide minimum priority keeps falling,
+which shrinks every weight and, through Adam's slow second-moment average, the effective step).
 """
 from __future__ import annotations
 
@@ -35,6 +42,12 @@ from typing import Dict, Tuple
 import numpy as np
 
 from ship_ident.errors import ShipIdentError
+
+
+# Below this capacity a full cumulative sum per draw is cheaper than the sum tree's descent and
+# parent updates; above it the tree wins (benchmarks/replay.py on this 2-core CPU: draw+update
+# ~20 vs ~105 us at 1e3, ~50 vs ~135 us at 1e4, ~300 vs ~170 us at 1e5, ~3.6 ms vs ~0.22 ms at 1e6).
+CUMSUM_MAX_CAPACITY = 1 << 14
 
 
 class ReplayError(ShipIdentError):
@@ -132,8 +145,11 @@ class PrioritizedReplay(_RingStore):
     prioritized = True
 
     def __init__(self, capacity: int, fields: Dict[str, int], alpha: float = 0.6, beta0: float = 0.4,
-                 eps: float = 1e-6):
+                 eps: float = 1e-6, normalise: str = 'buffer', backend: str = 'auto'):
         super().__init__(capacity, fields)
+        if normalise not in ('buffer', 'batch'):
+            raise ReplayError(f"PER weight normalisation must be 'buffer' or 'batch', got {normalise!r}")
+        self.normalise = normalise
         if not (0.0 <= alpha <= 1.0):
             raise ReplayError(f'PER alpha must be in [0, 1], got {alpha}')
         if not (0.0 <= beta0 <= 1.0):
@@ -144,14 +160,25 @@ class PrioritizedReplay(_RingStore):
         self.beta0 = float(beta0)
         self.beta = float(beta0)
         self.eps = float(eps)
-        self.size2 = 1 << max(0, int(np.ceil(np.log2(self.capacity))))
-        self.depth = int(np.log2(self.size2))
-        self.sum_tree = np.zeros(2 * self.size2)
-        self.min_tree = np.full(2 * self.size2, np.inf)
+        if backend == 'auto':
+            backend = 'cumsum' if self.capacity <= CUMSUM_MAX_CAPACITY else 'tree'
+        if backend not in ('cumsum', 'tree'):
+            raise ReplayError(f"PER backend must be 'auto', 'cumsum' or 'tree', got {backend!r}")
+        self.backend = backend
+        if backend == 'tree':
+            self.size2 = 1 << max(0, int(np.ceil(np.log2(self.capacity))))
+            self.depth = int(np.log2(self.size2))
+            self.sum_tree = np.zeros(2 * self.size2)
+            self.min_tree = np.full(2 * self.size2, np.inf)
+        else:
+            self._prio = np.zeros(self.capacity)
         self.max_priority = 1.0   # of p**alpha; Schaul: new transitions get the maximal priority
 
     # -- tree maintenance --------------------------------------------------------------------
     def _set(self, idx: np.ndarray, values: np.ndarray) -> None:
+        if self.backend == 'cumsum':
+            self._prio[idx] = values
+            return
         node = np.asarray(idx, dtype=np.int64) + self.size2
         self.sum_tree[node] = values
         self.min_tree[node] = values
@@ -165,10 +192,19 @@ class PrioritizedReplay(_RingStore):
 
     @property
     def total(self) -> float:
+        if self.backend == 'cumsum':
+            return float(np.sum(self._prio[:self.size]))
         return float(self.sum_tree[1])
+
+    def _min_priority(self) -> float:
+        if self.backend == 'cumsum':
+            return float(np.min(self._prio[:self.size]))
+        return float(self.min_tree[1])
 
     def priorities(self) -> np.ndarray:
         """The stored priorities ``p_i**alpha`` of the filled slots (a copy)."""
+        if self.backend == 'cumsum':
+            return self._prio[:self.size].copy()
         return self.sum_tree[self.size2:self.size2 + self.size].copy()
 
     def probabilities(self) -> np.ndarray:
@@ -202,15 +238,18 @@ class PrioritizedReplay(_RingStore):
             raise ReplayError('cannot sample from an empty replay buffer')
         batch = int(batch)
         beta = self.beta if beta is None else float(beta)
-        total = self.total
-        seg = total / batch
-        mass = (np.arange(batch) + rng.random(batch)) * seg
-        idx = self._find(mass)
-        p = self.sum_tree[idx + self.size2]
-        # a zero-priority slot can only be hit by rounding at a boundary; it has weight of the minimum
-        prob = p / total
-        p_min = self.min_tree[1] / total
-        w = (prob / p_min) ** (-beta)       # = (N P(i))^-beta / (N P_min)^-beta
+        if self.backend == 'cumsum':
+            prio = self._prio[:self.size]
+            c = np.cumsum(prio)
+            mass = (np.arange(batch) + rng.random(batch)) * (c[-1] / batch)
+            idx = np.minimum(np.searchsorted(c, mass, side='right'), self.size - 1)
+            p = prio[idx]
+        else:
+            mass = (np.arange(batch) + rng.random(batch)) * (self.total / batch)
+            idx = self._find(mass)
+            p = self.sum_tree[idx + self.size2]
+        p_min = self._min_priority() if self.normalise == 'buffer' else p.min()
+        w = (p / p_min) ** (-beta)       # = (N P(i))^-beta / (N P_min)^-beta
         return idx, w
 
     def update_priorities(self, idx: np.ndarray, td_errors: np.ndarray) -> None:

@@ -1,0 +1,74 @@
+"""Actor / critic structure of Zhu et al. (2023), section 3.3, and the NumPy forward."""
+import numpy as np
+import torch
+from torch import nn
+
+from ship_ident.learning.networks import Actor, Critic, NumpyActor, load_arrays, state_arrays
+
+
+def _linears(module):
+    return [m for m in module.modules() if isinstance(m, nn.Linear)]
+
+
+def test_actor_structure_and_sigmoid_tanh_head():
+    torch.manual_seed(0)
+    actor = Actor(head='sigmoid_tanh')
+    lin = _linears(actor)
+    assert [(m.in_features, m.out_features) for m in lin] == [(4, 128), (128, 128), (128, 3)]
+    # push the pre-activations far out: u' stays in (0, 1), v', r' in (-1, 1)
+    with torch.no_grad():
+        actor.out.weight.mul_(1e4)
+    y = actor(torch.randn(256, 4) * 10)
+    assert y.shape == (256, 3)
+    assert torch.all((y[:, 0] >= 0) & (y[:, 0] <= 1))
+    assert torch.all((y[:, 1:] >= -1) & (y[:, 1:] <= 1))
+    assert (y[:, 1:] < 0).any()       # tanh outputs take both signs, the sigmoid one cannot
+    lin_actor = Actor(head='linear')
+    with torch.no_grad():
+        lin_actor.out.weight.mul_(1e4)
+    assert lin_actor(torch.randn(64, 4) * 10).abs().max() > 1
+
+
+def test_critic_structure():
+    critic = Critic()
+    shapes = {n: tuple(p.shape) for n, p in critic.named_parameters() if n.endswith('weight')}
+    # state branch 2 FC, action branch 1 FC, concatenation, 2 FC -> Q: five FC layers, 7 inputs
+    assert shapes == {'state_branch.0.weight': (128, 4), 'state_branch.2.weight': (128, 128),
+                      'action_branch.0.weight': (128, 3), 'joint.0.weight': (128, 256),
+                      'out.weight': (1, 128)}
+    q = critic(torch.randn(10, 4), torch.randn(10, 3))
+    assert q.shape == (10,)
+
+
+def test_final_layers_start_near_zero():
+    actor = Actor(head='linear')
+    assert actor(torch.randn(100, 4)).abs().max() < 0.05
+    assert Critic()(torch.randn(100, 4), torch.randn(100, 3)).abs().max() < 0.05
+
+
+def test_numpy_actor_matches_torch():
+    torch.manual_seed(1)
+    for head in ('sigmoid_tanh', 'linear'):
+        actor = Actor(head=head)
+        with torch.no_grad():
+            actor.out.weight.mul_(100)
+        x = np.random.default_rng(0).normal(size=(50, 4))
+        ref = actor(torch.as_tensor(x, dtype=torch.float32)).detach().numpy()
+        npa = NumpyActor(actor)
+        assert np.allclose(npa(x), ref, atol=1e-5)
+        assert np.allclose(npa(x[3]), ref[3], atol=1e-5)     # a single state (4,)
+
+
+def test_state_arrays_round_trip_and_shape_check():
+    a, b = Actor(), Actor()
+    arrays = state_arrays(a, 'actor')
+    assert all(v.dtype == np.float32 for v in arrays.values())
+    assert load_arrays(b, 'actor', arrays) == []
+    x = torch.randn(5, 4)
+    assert torch.allclose(a(x), b(x))
+    bad = dict(arrays)
+    bad['actor.out.weight'] = np.zeros((3, 64), np.float32)
+    problems = load_arrays(b, 'actor', bad)
+    assert problems and 'shape (3, 64)' in problems[0]
+    del bad['actor.out.bias']
+    assert any('missing' in p for p in load_arrays(b, 'actor', bad))

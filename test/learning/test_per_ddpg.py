@@ -1,0 +1,284 @@
+"""The PER-DDPG agent: configuration, MDP, improved target, learning, online API, persistence."""
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from ship_ident.learning.base import MethodError, make_method, method_class, method_names
+from ship_ident.learning.per_ddpg import FAITHFUL, OURS, PerDdpg
+
+
+def linear_system(n=2000, seed=0):
+    """A small ship-like linear system with a held random rudder: (S, S_next), shape (n-1, 4)."""
+    rng = np.random.default_rng(seed)
+    x = np.zeros((n, 4))
+    x[0, 0] = 5.0
+    d = 0.0
+    for k in range(n - 1):
+        if k % 60 == 0:
+            d = rng.uniform(-0.3, 0.3)
+        u, v, r, _ = x[k]
+        x[k, 3] = d
+        x[k + 1, :3] = [u - 0.01 * (u - 5.0) - 0.05 * d * d, 0.95 * v + 0.02 * r + 0.03 * d,
+                        0.9 * r + 0.01 * v + 0.05 * d]
+    x[-1, 3] = d
+    return x[:-1], x[1:]
+
+
+def rmse_norm(pred, target, scale):
+    return float(np.sqrt(np.mean(((pred - target) / scale) ** 2, axis=0)).mean())
+
+
+def test_registered_names():
+    names = method_names()
+    for n in ('per-ddpg', 'per-ddpg-faithful', 'ddpg'):
+        assert n in names
+    assert method_class('ddpg').defaults.per is False
+    assert method_class('per-ddpg').defaults.per is True
+
+
+def test_faithful_configuration_matches_the_paper():
+    m = make_method('per-ddpg-faithful')
+    hp = m.hp
+    # Zhu et al. 2023, section 3.3
+    assert (hp.hidden, hp.buffer_size, hp.batch_size, hp.tau) == (128, 1000, 128, 0.005)
+    assert hp.actor_head == 'sigmoid_tanh' and hp.parameterisation == 'absolute'
+    assert hp.interaction == 'episodes' and hp.fresh_actions is False
+    # Lillicrap et al. 2015
+    assert (hp.lr_actor, hp.lr_critic, hp.exploration, hp.ou_theta, hp.noise_sigma) == (1e-4, 1e-3, 'ou', 0.15, 0.2)
+    assert hp.lr_schedule == 'constant' and hp.noise_final_fraction == 1.0
+    # Schaul et al. 2016, proportional variant
+    assert hp.per and (hp.per_alpha, hp.per_beta0) == (0.6, 0.4)
+    assert m.buffer is None
+    # improved DDPG = the same without PER
+    assert make_method('per-ddpg-faithful', per=False).hp.per is False
+    ours = make_method('per-ddpg').hp
+    assert ours.parameterisation == 'scaled_residual' and ours.buffer_size == 1_000_000 and ours.fresh_actions
+
+
+def test_reward_sign():
+    g = np.array([0.1, -0.2, 0.3])
+    assert PerDdpg.reward(g, g) == 0.0
+    assert PerDdpg.reward(g + [0.1, 0.0, -0.2], g) == pytest.approx(-0.3)
+    rng = np.random.default_rng(0)
+    assert np.all(PerDdpg.reward(rng.normal(size=(100, 3)), rng.normal(size=(100, 3))) < 0)
+
+
+def test_scaled_residual_codes_and_reward_units():
+    S, Sn = linear_system(400)
+    m = make_method('per-ddpg', seed=0)
+    m._fit_normalisation(S, Sn, online=False)
+    s_n, sn_n = m.scaler.transform(S), m.scaler.transform(Sn[:, :3])
+    g = m._target_code(s_n, sn_n)
+    # sigma_delta is the RMS one-step change, so the target code has unit RMS per DOF
+    assert np.allclose(np.sqrt(np.mean(g ** 2, axis=0)), 1.0)
+    assert np.allclose(m._decode(s_n, g), sn_n)
+    # reward of persistence (code 0) = -sum |s' - s| / sigma_delta
+    assert np.allclose(m.reward(np.zeros_like(g), g), -np.sum(np.abs(sn_n - s_n[:, :3]) / m.sigma_delta, axis=1))
+    f = make_method('per-ddpg-faithful')
+    f._fit_normalisation(S, Sn, online=False)
+    assert np.allclose(f._target_code(s_n, sn_n), sn_n)        # absolute: the action is the next state
+
+
+def _agent_with_buffer(name='per-ddpg-faithful', **hp):
+    S, Sn = linear_system(600)
+    m = make_method(name, seed=3, **hp)
+    m._fit_normalisation(S, Sn, online=False)
+    m._make_buffer()
+    s_n = m.scaler.transform(S)
+    g = m._target_code(s_n, m.scaler.transform(Sn[:, :3]))
+    for i in range(300):
+        m._store(s_n[i], g[i])
+    return m
+
+
+def test_improved_target_is_the_reward_without_bootstrapping():
+    m = _agent_with_buffer()
+    m2 = copy.deepcopy(m)
+    # garbage in the target networks must not matter: y = r (Eq. 11)
+    with torch.no_grad():
+        for p in list(m2.target_critic.parameters()) + list(m2.target_actor.parameters()):
+            p.fill_(1e3)
+    rng = copy.deepcopy(m.rng)
+    idx, w = copy.deepcopy(m.buffer).sample(m.hp.batch_size, rng)
+    s = torch.as_tensor(m.buffer.data['s'][idx], dtype=torch.float32)
+    a = torch.as_tensor(m.buffer.data['a'][idx], dtype=torch.float32)
+    r = m.buffer.data['r'][idx, 0]
+    # the stored reward is Eq. 8 of the stored action (normalised units)
+    assert np.allclose(r, PerDdpg.reward(m.buffer.data['a'][idx], m.buffer.data['g'][idx]))
+    with torch.no_grad():
+        q = m.critic(s, a).numpy().astype(float)
+    expected = float(np.mean(w * (r - q) ** 2))                # Eq. 17 with y = r
+    loss, _ = m._learn()
+    loss2, _ = m2._learn()
+    assert loss == pytest.approx(expected, rel=1e-5)
+    assert loss2 == loss
+    for p, p2 in zip(m.critic.parameters(), m2.critic.parameters()):
+        assert torch.equal(p, p2)
+    # new priorities are |TD error| (+ eps) ** alpha of the updated slots
+    td = np.abs(r - q)
+    got = m.buffer.priorities()[idx]
+    last = {int(i): k for k, i in enumerate(idx)}      # duplicates: the last write wins
+    for i, k in last.items():
+        assert m.buffer.priorities()[i] == pytest.approx((td[k] + m.hp.per_eps) ** m.hp.per_alpha, rel=1e-4)
+    assert got.shape == idx.shape
+
+
+def test_fresh_actions_recompute_the_reward():
+    m = _agent_with_buffer('per-ddpg')
+    loss, mean_r = m._learn()
+    assert mean_r < 0 and np.isfinite(loss)
+    assert np.all(m.buffer.data['r'] == 0.0)      # nothing stored: rewards are recomputed per update
+
+
+def test_predict_shapes_and_errors():
+    S, Sn = linear_system(400)
+    m = make_method('per-ddpg', seed=0)
+    with pytest.raises(MethodError, match='before'):
+        m.predict(S[0])
+    m.fit(S, Sn, n_steps=3)
+    assert m.predict(S[0]).shape == (3,)
+    assert m.predict(S[:7]).shape == (7, 3)
+    # the untrained scaled-residual actor starts near persistence
+    assert np.allclose(m.predict(S[:7]), S[:7, :3], atol=0.05 * np.abs(S[:, :3]).max(0))
+    with pytest.raises(MethodError, match='shape'):
+        m.predict(np.zeros(3))
+    with pytest.raises(MethodError):
+        m.fit(S[:, :3], Sn)
+    with pytest.raises(MethodError, match='NaN'):
+        m.fit(np.full((5, 4), np.nan), Sn[:5])
+    with pytest.raises(MethodError, match='unknown hyperparameter'):
+        make_method('per-ddpg', gamma=0.99)
+    with pytest.raises(MethodError, match='parameterisation'):
+        make_method('per-ddpg', parameterisation='bogus')
+
+
+def test_learning_beats_persistence_on_a_linear_system():
+    S, Sn = linear_system(2000)
+    tr, va = slice(0, 1500), slice(1500, None)
+    m = make_method('per-ddpg', seed=0)
+    logs = []
+    info = m.fit(S[tr], Sn[tr], n_steps=1500, callback=logs.append, val=(S[va], Sn[va]))
+    scale = m.scaler.scale[:3]
+    pers = rmse_norm(S[va, :3], Sn[va, :3], scale)
+    model = rmse_norm(m.predict(S[va]), Sn[va, :3], scale)
+    assert model < 0.7 * pers, (model, pers)
+    assert info["steps"] == 1500 and logs and logs[-1]["step"] == 1500
+    assert {'step', 'wall_s', 'critic_loss', 'mean_reward', 'train_cumulative_reward', 'val_rmse'} <= set(logs[-1])
+    assert logs[-1]['val_rmse'] == pytest.approx(model, rel=1e-6)
+    assert logs[-1]['train_cumulative_reward'] > logs[0]['train_cumulative_reward']
+
+
+def test_faithful_episodes_run_and_log():
+    S, Sn = linear_system(400)
+    m = make_method('per-ddpg-faithful', seed=0, per=False)
+    logs = []
+    m.fit(S, Sn, n_steps=150, callback=logs.append)
+    assert m.steps == 150 and m.buffer.n_added == 150 + 127   # one update per interaction after a batch
+    assert len(m.buffer) == 277
+    assert m.predict(S[:2]).shape == (2, 3)
+
+
+def test_deterministic_under_a_seed():
+    S, Sn = linear_system(500)
+    preds = []
+    for _ in range(2):
+        m = make_method('per-ddpg', seed=5)
+        m.fit(S, Sn, n_steps=30)
+        preds.append(m.predict(S))
+    assert np.array_equal(preds[0], preds[1])
+    m = make_method('per-ddpg', seed=6)
+    m.fit(S, Sn, n_steps=30)
+    assert not np.array_equal(preds[0], m.predict(S))
+
+
+def test_online_warmup_freezes_the_scaler():
+    S, Sn = linear_system(901)
+    m = make_method('per-ddpg', seed=0, warmup=200)
+    for i in range(199):
+        m.observe(S[i], Sn[i])
+    assert not m.ready and m.update(5)['updated'] == 0
+    with pytest.raises(MethodError):
+        m.predict(S[0])
+    m.observe(S[199], Sn[199])
+    scale = m.scaler.scale.copy()
+    sd = m.sigma_delta.copy()
+    # the warm-up scale is the MaxAbs of the first 200 transitions widened by the margin (or a floor)
+    assert np.allclose(scale, np.maximum(np.abs(S[:200]).max(0) * 1.5, m.hp.min_scale))
+    assert len(m.buffer) == 200
+    stats = m.update(4)
+    assert stats['updated'] == 4 and stats['steps'] == 4 and np.isfinite(stats['critic_loss'])
+    assert {'critic_loss', 'mean_reward', 'lr_actor', 'lr_critic'} <= set(stats)
+    assert m.ready
+    for i in range(200, 900):
+        m.observe(S[i], Sn[i])
+    assert np.array_equal(m.scaler.scale, scale) and np.array_equal(m.sigma_delta, sd)
+    assert len(m.buffer) == 900
+    assert m.predict(S[0]).shape == (3,)
+    with pytest.raises(MethodError):
+        m.observe(S[0][:3], Sn[0])
+    with pytest.raises(MethodError, match='NaN'):
+        m.observe(np.full(4, np.nan), Sn[0])
+
+
+def test_online_faithful_stores_noisy_actions():
+    S, Sn = linear_system(400)
+    m = make_method('per-ddpg-faithful', seed=0, warmup=150)
+    for i in range(300):
+        m.observe(S[i], Sn[i])
+    a = m.buffer.data['a'][:300]
+    assert np.std(a) > 0.05          # OU exploration noise on the stored actions
+    assert m.update(2)['updated'] == 2
+
+
+@pytest.mark.parametrize('name', ['per-ddpg', 'per-ddpg-faithful', 'ddpg'])
+def test_save_load_round_trip(name):
+    S, Sn = linear_system(400)
+    m = make_method(name, seed=1)
+    m.fit(S, Sn, n_steps=20)
+    config, tensors = m.get_state()
+    import json
+    config = json.loads(json.dumps(config))           # JSON-able
+    assert config['method'] == name and config['steps'] == 20
+    assert all(isinstance(v, np.ndarray) and v.dtype == np.float32 for v in tensors.values())
+    assert {'actor.out.weight', 'target_actor.out.weight', 'critic.out.weight'} <= set(tensors)
+    m2 = method_class(name).from_state(config, tensors)
+    assert np.allclose(m2.predict(S), m.predict(S), rtol=1e-6, atol=1e-9)
+    assert m2.ready and m2.hp == m.hp and m2.steps == 20
+
+
+def test_from_state_refuses_mismatches():
+    S, Sn = linear_system(300)
+    m = make_method('per-ddpg', seed=1)
+    m.fit(S, Sn, n_steps=2)
+    config, tensors = m.get_state()
+    cls = method_class('per-ddpg')
+    bad = dict(tensors)
+    bad['actor.out.weight'] = np.zeros((3, 64), np.float32)
+    with pytest.raises(MethodError, match=r'actor.out.weight.*shape \(3, 64\)'):
+        cls.from_state(config, bad)
+    bad = dict(tensors)
+    del bad['critic.out.bias']
+    with pytest.raises(MethodError, match='missing'):
+        cls.from_state(config, bad)
+    with pytest.raises(MethodError, match='not'):
+        method_class('ddpg').from_state(config, tensors)
+    with pytest.raises(MethodError, match='sigma_delta'):
+        cls.from_state(dict(config, sigma_delta=[1.0, -1.0, 1.0]), tensors)
+    with pytest.raises(MethodError, match='hyperparameter'):
+        cls.from_state(dict(config, hyperparameters=dict(config['hyperparameters'], hidden=64, bogus=1)), tensors)
+    with pytest.raises(MethodError, match='shape'):
+        cls.from_state(dict(config, hyperparameters=dict(config['hyperparameters'], hidden=64)), tensors)
+    with pytest.raises(MethodError, match='format version'):
+        cls.from_state(dict(config, format_version=99), tensors)
+    with pytest.raises(MethodError):
+        cls.from_state(dict(config, scaler={'kind': 'maxabs', 'scale': [1, 2]}), tensors)
+
+
+def test_hyperparameters_are_one_dataclass_with_sources():
+    fields = {f.name for f in dataclasses.fields(FAITHFUL)}
+    assert {'buffer_size', 'batch_size', 'tau', 'per_alpha', 'per_beta0', 'per_eps', 'lr_actor', 'lr_critic',
+            'ou_theta', 'noise_sigma'} <= fields
+    assert OURS.per and OURS.predict_with in ('online', 'target')
