@@ -64,6 +64,7 @@ class ExtractResult:
     counts: Counter = field(default_factory=Counter)     # messages read, by stream
     causal: bool = False
     gyro_bias: float = 0.0       # rad/s (FRD r), removed from r
+    gps_keep_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # fixes used (times)
     aided: bool = False          # the velocity filter used the accelerometer
 
     def summary(self) -> str:
@@ -342,7 +343,8 @@ def estimate(log: SensorLog, causal: bool = False) -> ExtractResult:
                       x=state[ok, 0], y=state[ok, 1], delta=delta[ok], source=log.path)
     counts = Counter({k: v for k, v in log.counts.items()})
     return ExtractResult(traj=traj, grid_ns=g, t_origin_ns=t_origin, origin=origin, rejected=rejected,
-                         dropped=dropped, counts=counts, causal=causal, gyro_bias=gyro_bias, aided=aided)
+                         dropped=dropped, counts=counts, causal=causal, gyro_bias=gyro_bias, aided=aided,
+                         gps_keep_ns=gt.copy())
 
 
 def extract(path, settings: Optional[ExtractSettings] = None, causal: bool = False) -> ExtractResult:

@@ -1,10 +1,425 @@
-"""The ``player`` node: not implemented yet."""
+"""The ``player`` node: replays a bag of GPS, IMU and rudder messages and publishes what the
+``simulator`` publishes, estimated from them.
+
+``ros2 run ship_ident player --ros-args -p bag_path:=bags/usv_zigzag_15 -p rate:=5.0``
+
+At start-up the node reads the whole bag (rosbag2 mcap/sqlite3 directory, bare ``.mcap`` file or
+ROS 1 ``.bag``; :mod:`ship_ident.bagio.read`) and runs the extraction of ``ship-ident extract``
+with the same settings (:mod:`ship_ident.bagio.estimate`; every setting is a parameter of the same
+name). It then replays the bag's timeline, scaled by ``rate``:
+
+=====================  ========================  ================================================
+topic                  type                      content
+=====================  ========================  ================================================
+``ship/state``         geometry_msgs/TwistStamped the estimated body twist (FLU): linear.x = u,
+                                                 linear.y = -v, angular.z = -r; ``base_link``
+``ship/rudder``        std_msgs/Float64          the rudder angle delta (rad, + to starboard)
+``ship/odom``          nav_msgs/Odometry         pose in ``odom`` (ENU, yaw = pi/2 - psi), child
+                                                 ``base_link``, twist as ``ship/state``
+``/clock``             rosgraph_msgs/Clock       the replayed bag time (``publish_clock``)
+the bag's sensor       as in the bag             the accepted raw messages (``republish_raw``)
+topics (``/gps/fix``,
+``/imu/data``, ...)
+=====================  ========================  ================================================
+
+The three ``ship/*`` topics are exactly the simulator's (types, frames, QoS reliable keep-last 100,
+REP 103 conversions from :mod:`ship_ident.ros.conversions`), so the identifier cannot tell the two
+apart. One estimated sample is published per grid point (``rate_hz``), stamped with its grid time
+on the bag's clock (``time_origin: bag``) or with the CSV's ``t`` (``time_origin: zero``, the
+simulator's convention: t = 0 at the bag's first whole second).
+
+What is published from bad data: nothing. Fixes with NO_FIX, NaN fields or impossible jumps, bad
+IMU or rudder messages are not republished, and grid points inside a gap of good fixes (more than
+``max_gps_gap_s``) are not published either; the counts are logged at start-up.
+
+Estimate. By default the published samples are those of ``ship-ident extract`` for the same bag
+(Kalman filter + RTS smoother: they use the whole bag, possible because it is a replay): the
+player's ``ship/state`` equals the CSV. With ``causal: true`` they are the forward Kalman filter's
+(only data stamped at or before each grid time): what a node on the boat could publish live; it
+lags and needs some 10 s to converge (docs/bags.md gives its errors).
+
+Timing. Event k (a raw message at its log time, a sample at its grid time) is due at wall time
+``start + (t_k - t_first) / rate``; a steady timer (at most every 2 ms) publishes what is due.
+``rate: 0`` replays as fast as the consumer keeps up: it waits for a subscriber on ``ship/state``,
+publishes at most ``max_samples_per_s`` samples per wall second, and every 20 samples waits (at
+most 1 s) until the reliable subscribers have acknowledged them. ``start_offset_s`` skips the
+first seconds of the bag; ``loop`` replays it again and again, each pass shifted in time by the
+bag's length plus 1 s, so that stamps and /clock keep increasing (the 1 s is a gap no transition
+bridges). Without ``loop`` the node exits with status 0 after the last message (having waited at
+most 2 s for acknowledgements). A bad bag or parameter is one error line and exit status 2.
+"""
+import copy
+import importlib
+import math
 import sys
+import time
+from dataclasses import fields
+
+import numpy as np
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.task import Future
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import TwistStamped
+from nav_msgs.msg import Odometry
+from rosgraph_msgs.msg import Clock as ClockMsg
+from std_msgs.msg import Float64
+
+from ship_ident.bagio.estimate import NS, estimate
+from ship_ident.bagio.read import (SETTING_CHOICES, SETTING_HELP, SETTING_RANGES, ExtractSettings,
+                                   SensorDecoder, check_topics, open_bag, read_sensors)
+from ship_ident.errors import ShipIdentError
+from ship_ident.ros import conversions as cv
+from ship_ident.ros import params
+
+NODE_NAME = 'player'
+
+_MIN_TIMER_PERIOD_S = 0.002
+_MAX_LAG_S = 1.0
+_ACK_TIMEOUT_S = 2.0
+_FAST_ACK_EVERY = 20
+_LOOP_GAP_NS = NS
+
+
+def _sign_check(v):
+    return None if v in (1.0, -1.0) else f'must be 1 or -1, got {v!r}'
+
+
+def _setting_specs():
+    out = []
+    for f in fields(ExtractSettings):
+        help_text = SETTING_HELP[f.name]
+        kw = {}
+        if f.name == 'rudder_sign':
+            kw = dict(range=(-1.0, 1.0), check=_sign_check)
+        elif f.name in SETTING_CHOICES:
+            kw = dict(choices=SETTING_CHOICES[f.name])
+        elif f.name in SETTING_RANGES:
+            kw = dict(range=SETTING_RANGES[f.name])
+        out.append(params.ParamSpec(f.name, f.default, f'extraction, as ship-ident extract: {help_text}',
+                                    read_only=True, **kw))
+    return tuple(out)
+
+
+PARAMETERS = (
+    params.ParamSpec('bag_path', '', 'the bag to replay: rosbag2 directory (mcap or sqlite3), bare .mcap file '
+                     'or ROS 1 .bag (required)', read_only=True),
+    params.ParamSpec('rate', 1.0, 'replay speed: bag seconds per wall second (5 = five times real time); '
+                     '0 = as fast as the consumer keeps up', range=(0.0, 10000.0)),
+    params.ParamSpec('loop', False, 'replay the bag again and again (stamps keep increasing)', read_only=True),
+    params.ParamSpec('start_offset_s', 0.0, 'skip this many seconds at the start of the bag',
+                     range=(0.0, 1.0e7), read_only=True),
+    params.ParamSpec('publish_clock', True, 'publish /clock = the replayed bag time, for use_sim_time',
+                     read_only=True),
+    params.ParamSpec('republish_raw', True, 'republish the accepted raw sensor messages on their bag topics',
+                     read_only=True),
+    params.ParamSpec('causal', False, 'publish the forward Kalman filter (live-like, lags) instead of the '
+                     'smoother that ship-ident extract uses', read_only=True),
+    params.ParamSpec('time_origin', 'bag', "stamps: 'bag' = the bag's clock; 'zero' = seconds from the bag's "
+                     "first whole second (the CSV's t, the simulator's convention)", choices=('bag', 'zero'),
+                     read_only=True),
+    params.ParamSpec('wait_for_subscribers_s', 0.0, 'before the first message, wait up to this many wall '
+                     'seconds for a subscriber on every ship/* topic (0 = start at once)',
+                     range=(0.0, 3600.0), read_only=True),
+    params.ParamSpec('max_samples_per_s', 500.0, 'rate 0 only: at most this many estimated samples per '
+                     'wall second', range=(1.0, 100000.0)),
+    params.ParamSpec('log_period_s', 10.0, 'bag seconds between log lines (0 = quiet)', range=(0.0, 1.0e7)),
+) + _setting_specs()
+
+
+def _msg_class(msgtype: str):
+    pkg, _, name = msgtype.split('/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), name)
+
+
+def to_ros(obj, cls):
+    """A rosbags message object (ROS 1 or 2) -> an rclpy message of ``cls``, field by field."""
+    msg = cls()
+    for name in cls.get_fields_and_field_types():
+        if not hasattr(obj, name):
+            continue                                    # e.g. ROS 1 Header.seq has no place here
+        val = getattr(obj, name)
+        cur = getattr(msg, name)
+        if hasattr(cur, 'get_fields_and_field_types'):
+            setattr(msg, name, to_ros(val, type(cur)))
+        elif isinstance(val, np.ndarray):
+            setattr(msg, name, np.asarray(val, dtype=cur.dtype) if isinstance(cur, np.ndarray) else val.tolist())
+        elif isinstance(val, list) and val and hasattr(val[0], '__msgtype__'):
+            sub = _msg_class(val[0].__msgtype__)
+            setattr(msg, name, [to_ros(v, sub) for v in val])
+        else:
+            setattr(msg, name, val)
+    return msg
+
+
+def _time(ns: int) -> Time:
+    return Time(sec=int(ns // NS), nanosec=int(ns % NS))
+
+
+class PlayerNode(Node):
+    """Replays a bag and publishes the estimated ship state as the simulator does."""
+
+    def __init__(self):
+        super().__init__(NODE_NAME)
+        self.params = params.declare(self, PARAMETERS, on_change=self._on_parameters_changed)
+        p = self.params.values()
+        self.settings = ExtractSettings(**{f.name: p[f.name] for f in fields(ExtractSettings)}).validate()
+        path = p['bag_path']
+        if not path:
+            raise ShipIdentError("parameter 'bag_path' is required: the bag to replay "
+                                 "(-p bag_path:=DIR_OR_FILE)")
+        t_load = time.monotonic()
+        log = read_sensors(path, self.settings)
+        self.result = estimate(log, causal=p['causal'])
+        shift = -self.result.t_origin_ns if p['time_origin'] == 'zero' else 0
+        self._stamp_shift = shift
+        self._build_events(path, log, p)
+        self.get_logger().info(
+            f'{path}: {self.result.summary()}; replaying {len(self.events)} events '
+            f'({self.n_samples} estimated samples) at rate {p["rate"]:g}'
+            f'{" (as fast as the consumer keeps up)" if p["rate"] == 0 else ""}'
+            f'{", looping" if p["loop"] else ""} (loaded in {time.monotonic() - t_load:.2f} s)')
+
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_state = self.create_publisher(TwistStamped, 'ship/state', qos)
+        self.pub_rudder = self.create_publisher(Float64, 'ship/rudder', qos)
+        self.pub_odom = self.create_publisher(Odometry, 'ship/odom', qos)
+        self.pub_clock = self.create_publisher(ClockMsg, '/clock', QoSProfile(depth=10)) if p['publish_clock'] else None
+        self.pub_raw = {}
+        if p['republish_raw']:
+            for topic, msgtype in self.raw_types.items():
+                self.pub_raw[topic] = self.create_publisher(_msg_class(msgtype), topic, qos)
+
+        self.finished = Future()
+        self.published_samples = 0
+        self._pass = 0
+        self._i = 0
+        self._last_clock = -1
+        self._next_log_ns = None
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._timer = None
+        self._lag_warned = False
+        self._since_ack = 0
+        self._wait_deadline = time.monotonic() + p['wait_for_subscribers_s']
+        if p['wait_for_subscribers_s'] > 0 or p['rate'] == 0:
+            if p['rate'] == 0 and p['wait_for_subscribers_s'] == 0:
+                self._wait_deadline = float('inf')         # rate 0 needs a consumer to keep up with
+            self._wait_timer = self.create_timer(0.01, self._wait_for_subscribers, clock=self._steady)
+        else:
+            self._start()
+
+    # -- the timeline ---------------------------------------------------------------------------
+
+    def _build_events(self, path, log, p):
+        """Time-ordered (t_ns, kind, payload): kind 0 a raw message, 1 an estimated sample."""
+        s = self.settings
+        res = self.result
+        keep_fix = set(int(t) for t in res.gps_keep_ns)
+        dec = SensorDecoder(s)
+        events = []
+        self.raw_types = {}
+        with open_bag(path) as bag:
+            types = check_topics(bag, s)
+            self.raw_types = {s.gps_topic: types['gps'], s.imu_topic: types['imu'], s.rudder_topic: types['rudder']}
+            classes = {t: _msg_class(m) for t, m in self.raw_types.items()}
+            for m in bag.iter_messages([s.gps_topic, s.imu_topic, s.rudder_topic]):
+                if m.topic == s.gps_topic:
+                    ok = dec.gps(m.msg, m.log_ns)
+                    ok = ok is not None and int(ok[0]) in keep_fix
+                elif m.topic == s.imu_topic:
+                    ok = dec.imu(m.msg, m.log_ns) is not None
+                else:
+                    ok = dec.rudder(types['rudder'], m.msg, m.log_ns) is not None
+                if ok and p['republish_raw']:
+                    events.append((int(m.log_ns), 0, (m.topic, to_ros(m.msg, classes[m.topic]))))
+        tr = res.traj
+        for k in range(len(tr)):
+            events.append((int(res.grid_ns[k]), 1, (tr.u[k], tr.v[k], tr.r[k], tr.psi[k], tr.x[k], tr.y[k],
+                                                    tr.delta[k])))
+        events.sort(key=lambda e: (e[0], e[1]))
+        start = (events[0][0] if events else 0) + int(round(p['start_offset_s'] * NS))
+        events = [e for e in events if e[0] >= start]
+        if not any(e[1] == 1 for e in events):
+            raise ShipIdentError(f'{path}: nothing to replay after start_offset_s = {p["start_offset_s"]:g} s '
+                                 f'(the estimate covers {tr.t[0]:.1f}-{tr.t[-1]:.1f} s of the bag)')
+        self.events = events
+        self.n_samples = sum(1 for e in events if e[1] == 1)
+        self.t_first = events[0][0]
+        self.period_ns = events[-1][0] - events[0][0] + _LOOP_GAP_NS
+
+    # -- start and pacing -----------------------------------------------------------------------
+
+    def _sample_publishers(self):
+        return [self.pub_state, self.pub_rudder, self.pub_odom]
+
+    def _wait_for_subscribers(self):
+        ready = all(pub.get_subscription_count() > 0 for pub in self._sample_publishers())
+        if ready or time.monotonic() >= self._wait_deadline:
+            if not ready:
+                self.get_logger().warning('no subscriber on every ship/* topic yet; starting anyway')
+            self.destroy_timer(self._wait_timer)
+            self._start()
+
+    def _start(self):
+        self._started_wall = time.monotonic()
+        self._anchor(self._started_wall)
+        self._make_timer()
+        self._publish_due()
+
+    def _anchor(self, now):
+        """The event at (pass, index) now is due at wall time ``now``."""
+        self._wall0 = now
+        self._t0 = self._event_time(self._i)
+
+    def _event_time(self, i):
+        return self.events[min(i, len(self.events) - 1)][0] + self._pass * self.period_ns
+
+    def _make_timer(self):
+        if self._timer is not None:
+            self.destroy_timer(self._timer)
+        rate = self.params['rate']
+        period = _MIN_TIMER_PERIOD_S if rate == 0 else max(_MIN_TIMER_PERIOD_S, min(0.02, 0.02 / rate))
+        self._timer = self.create_timer(period, self._publish_due, clock=self._steady)
+
+    def _on_parameters_changed(self, changed):
+        if 'rate' in changed and self._timer is not None:
+            self._anchor(time.monotonic())
+            self._make_timer()
+            self.get_logger().info(f'rate = {changed["rate"]:g}')
+
+    def _publish_due(self):
+        if self.finished.done():
+            return
+        rate = self.params['rate']
+        now = time.monotonic()
+        if rate == 0:
+            budget = max(1, int(self.params['max_samples_per_s'] * _MIN_TIMER_PERIOD_S + 0.999))
+            horizon = None
+        else:
+            horizon = self._t0 + int((now - self._wall0) * rate * NS)
+            if horizon - self._event_time(self._i) > _MAX_LAG_S * rate * NS:
+                if not self._lag_warned:
+                    self.get_logger().warning(f'cannot keep rate {rate:g} on this machine; continuing from now')
+                    self._lag_warned = True
+                self._anchor(now)
+                horizon = self._t0
+            budget = None
+        sent = 0
+        while not self.finished.done():
+            t = self._event_time(self._i)
+            if horizon is not None and t > horizon:
+                break
+            kind = self.events[self._i][1]
+            if budget is not None and kind == 1:
+                if sent >= budget:
+                    break
+                if self._since_ack >= _FAST_ACK_EVERY:
+                    self._wait_acks(1.0)
+                    self._since_ack = 0
+            self._publish_event(t, self.events[self._i])
+            if kind == 1:
+                sent += 1
+                self._since_ack += 1
+            self._advance()
+
+    def _advance(self):
+        self._i += 1
+        if self._i < len(self.events):
+            return
+        if self.params['loop']:
+            self._pass += 1
+            self._i = 0
+            self.get_logger().info(f'loop: pass {self._pass + 1}')
+            return
+        self._i = len(self.events) - 1
+        self.destroy_timer(self._timer)
+        self._timer = None
+        self.get_logger().info(f'published {self.published_samples} estimated samples in '
+                               f'{time.monotonic() - self._started_wall:.2f} s wall; end of bag')
+        self.finished.set_result(True)
+
+    # -- messages -------------------------------------------------------------------------------
+
+    def _publish_event(self, t_ns, ev):
+        stamp_ns = t_ns + self._stamp_shift
+        if self.pub_clock is not None and stamp_ns > self._last_clock:
+            self.pub_clock.publish(ClockMsg(clock=_time(stamp_ns)))
+            self._last_clock = stamp_ns
+        if ev[1] == 0:
+            topic, msg = ev[2]
+            pub = self.pub_raw.get(topic)
+            if pub is None:
+                return
+            if hasattr(msg, 'header'):
+                shift = self._stamp_shift + self._pass * self.period_ns
+                if shift:
+                    orig = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
+                    msg = copy.deepcopy(msg)
+                    msg.header.stamp = _time(orig + shift)
+            pub.publish(msg)
+            return
+        u, v, r, psi, x, y, delta = ev[2]
+        stamp = _time(stamp_ns)
+        vx, vy, wz = cv.body_frd_to_flu(u, v, r)
+        state = TwistStamped()
+        state.header.stamp = stamp
+        state.header.frame_id = 'base_link'
+        state.twist.linear.x, state.twist.linear.y, state.twist.angular.z = vx, vy, wz
+        self.pub_state.publish(state)
+        self.pub_rudder.publish(Float64(data=cv.rudder_to_ros(delta)))
+        odom = Odometry()
+        odom.header.stamp = stamp
+        odom.header.frame_id = 'odom'
+        odom.child_frame_id = 'base_link'
+        odom.pose.pose.position.x, odom.pose.pose.position.y = cv.ned_to_enu(x, y)
+        q = odom.pose.pose.orientation
+        q.x, q.y, q.z, q.w = cv.yaw_to_quaternion(cv.heading_to_yaw(psi))
+        odom.twist.twist = state.twist
+        self.pub_odom.publish(odom)
+        self.published_samples += 1
+        period = self.params['log_period_s']
+        if period > 0 and (self._next_log_ns is None or t_ns >= self._next_log_ns):
+            self._next_log_ns = t_ns + int(period * NS)
+            self.get_logger().info(
+                f'bag t {(t_ns - self.result.t_origin_ns) / NS:8.1f} s  u {u:6.3f} m/s  v {v:6.3f} m/s  '
+                f'r {math.degrees(r):7.3f} deg/s  psi {math.degrees(psi):8.2f} deg  delta {math.degrees(delta):6.2f} deg')
+
+    def _wait_acks(self, timeout_s):
+        deadline = time.monotonic() + timeout_s
+        ok = True
+        for pub in self._sample_publishers() + list(self.pub_raw.values()):
+            left = max(0.0, deadline - time.monotonic())
+            if pub.get_subscription_count() > 0:
+                ok = pub.wait_for_all_acked(Duration(seconds=left)) and ok
+        return ok
 
 
 def main(args=None):
-    print('ship_ident player: not implemented yet', file=sys.stderr)
-    return 3
+    rc = 0
+    try:
+        rclpy.init(args=args)
+        node = None
+        try:
+            node = PlayerNode()
+            rclpy.spin_until_future_complete(node, node.finished)
+            if node.finished.done():
+                node._wait_acks(_ACK_TIMEOUT_S)
+        except ShipIdentError as exc:
+            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+            rc = 2
+        finally:
+            if node is not None:
+                node.destroy_node()
+            if rclpy.ok():
+                rclpy.shutdown()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    return rc
 
 
 if __name__ == '__main__':

@@ -1,0 +1,160 @@
+"""The installed ``player`` executable, observed from another process.
+
+The player replays a bag made by ``make-bag``; the observer (test/ros/observer_player.py, its own
+process) records /ship/state, /ship/rudder, /ship/odom, /clock and the raw topics. What arrives must
+equal ``ship-ident extract`` of the same bag (the core, run here), converted to REP 103 here
+independently of ship_ident.ros.conversions; bad fixes must not come out; a bad bag is exit 2.
+"""
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ros_testing import installed_env, ros_env
+from ship_ident.bagio.estimate import NS, extract
+from ship_ident.bagio.write import write_messages
+from ship_ident.commands.make_bag import make_bag
+
+HERE = Path(__file__).resolve().parent
+T0_NS = 1_700_000_000 * NS
+
+
+def _play(ros_executable, install, tmp_path, bag, count, params=None, timeout=40.0):
+    out = tmp_path / 'observed.json'
+    obs = subprocess.Popen([sys.executable, str(HERE / 'observer_player.py'), str(out), '--count', str(count),
+                            '--timeout', str(timeout)],
+                           cwd=tmp_path, env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    args = [str(ros_executable('player')), '--ros-args', '-p', f'bag_path:={bag}', '-p', 'wait_for_subscribers_s:=20.0',
+            '-p', 'log_period_s:=0.0']
+    for k, v in (params or {}).items():
+        args += ['-p', f'{k}:={v}']
+    try:
+        pl = subprocess.run(args, cwd=tmp_path, env=installed_env(install), capture_output=True, text=True,
+                            timeout=timeout + 20)
+        o_out, o_err = obs.communicate(timeout=timeout + 10)
+    finally:
+        if obs.poll() is None:
+            obs.kill()
+            obs.communicate()
+    assert pl.returncode == 0, pl.stdout + pl.stderr
+    assert obs.returncode == 0, o_out + o_err + pl.stderr
+    return pl, json.loads(out.read_text())
+
+
+def _ns(sec, nsec):
+    return int(sec) * NS + int(nsec)
+
+
+@pytest.fixture(scope='module')
+def bag30(tmp_path_factory):
+    d = tmp_path_factory.mktemp('bags')
+    path, truth, _ = make_bag('usv', 'zigzag', 15.0, None, 30.0, 4, str(d / 'zz30'))
+    return path
+
+
+def _check_equals_extract(rec, res, shift_ns=0):
+    tr = res.traj
+    st, od = rec['state'], rec['odom']
+    assert len(st) == len(tr) == len(od) == len(rec['rudder'])
+    assert [_ns(m[0], m[1]) for m in st] == [int(g) + shift_ns for g in res.grid_ns]
+    assert {m[2] for m in st} == {'base_link'}
+    assert np.allclose([m[3] for m in st], tr.u, rtol=0, atol=1e-12)      # linear.x = u
+    assert np.allclose([m[4] for m in st], -tr.v, rtol=0, atol=1e-12)     # linear.y = -v
+    assert np.allclose([m[8] for m in st], -tr.r, rtol=0, atol=1e-12)     # angular.z = -r
+    assert np.allclose(rec['rudder'], tr.delta, rtol=0, atol=1e-12)
+    assert {(m[2], m[3]) for m in od} == {('odom', 'base_link')}
+    assert np.allclose([m[4] for m in od], tr.y, atol=1e-9)               # x East
+    assert np.allclose([m[5] for m in od], tr.x, atol=1e-9)               # y North
+    yaw = np.array([2 * math.atan2(m[9], m[10]) for m in od])
+    d = yaw - (math.pi / 2 - tr.psi)
+    assert np.allclose(np.arctan2(np.sin(d), np.cos(d)), 0.0, atol=1e-9)
+    assert [_ns(m[0], m[1]) for m in od] == [_ns(m[0], m[1]) for m in st]
+
+
+def test_player_state_matches_extract(ros_executable, colcon_install, tmp_path, bag30):
+    res = extract(bag30)
+    pl, rec = _play(ros_executable, colcon_install, tmp_path, bag30, len(res.traj), {'rate': 20.0})
+    _check_equals_extract(rec, res)
+    # raw topics republished: every message of this clean bag, on the bag's timeline
+    assert len(rec['fix']) == res.counts['gps'] and len(rec['imu']) == res.counts['imu']
+    assert len(rec['raw_rudder']) == res.counts['rudder']
+    # /clock: increasing, on the bag's clock, reaching the last sample
+    ck = [_ns(*c) for c in rec['clock']]
+    assert all(b > a for a, b in zip(ck, ck[1:]))
+    assert ck[-1] >= int(res.grid_ns[-1]) and ck[0] >= T0_NS
+    assert 'replaying' in pl.stderr + pl.stdout
+
+
+def test_player_fast_causal_zero_origin(ros_executable, colcon_install, tmp_path, bag30):
+    """rate 0 (as fast as the consumer keeps up), the causal filter, stamps from zero: still exactly
+    the core's causal estimate."""
+    res = extract(bag30, causal=True)
+    _, rec = _play(ros_executable, colcon_install, tmp_path, bag30, len(res.traj),
+                   {'rate': 0.0, 'causal': True, 'time_origin': 'zero', 'republish_raw': False})
+    _check_equals_extract(rec, res, shift_ns=-res.t_origin_ns)
+    assert not rec['fix'] and not rec['imu']
+    assert _ns(*rec['state'][0][:2]) == 0
+
+
+def test_player_publishes_nothing_from_bad_fixes(ros_executable, colcon_install, tmp_path, bag30):
+    # rebuild the bag's messages with a NO_FIX stretch (10-16 s) and a few NaN/jump fixes
+    from ship_ident.bagio.sensors import SensorConfig, simulate_sensors
+    from ship_ident.bagio.write import sensor_messages
+    from ship_ident.maneuvers import simulate
+    msgs = sensor_messages(simulate_sensors(simulate('usv', 'zigzag', 15.0, rate_hz=50.0, duration_s=30.0),
+                                            SensorConfig(), seed=4))
+    bad_stamps = set()
+    for k, m in enumerate(m for m in msgs if m.topic == '/gps/fix'):
+        t = (m.values['stamp_ns'] - T0_NS) / NS
+        if 10.0 <= t < 16.0:
+            m.values['status'] = -1
+        elif k % 29 == 3:
+            m.values['latitude'] = math.nan
+        elif k % 31 == 9:
+            m.values['latitude'] += 0.02
+        else:
+            continue
+        bad_stamps.add(m.values['stamp_ns'])
+    bag = write_messages(tmp_path / 'bad', msgs)
+    res = extract(bag)
+    assert res.rejected['gps: NO_FIX'] == 30 and res.rejected['gps: impossible jump'] > 0
+    _, rec = _play(ros_executable, colcon_install, tmp_path, bag, len(res.traj), {'rate': 20.0})
+    _check_equals_extract(rec, res)
+    fixes = rec['fix']
+    assert len(fixes) == 151 - len(bad_stamps)
+    assert not any(_ns(f[0], f[1]) in bad_stamps for f in fixes)
+    assert all(f[2] >= 0 and math.isfinite(f[3]) for f in fixes)
+    t = np.array([(_ns(m[0], m[1]) - T0_NS) / NS for m in rec['state']])
+    assert not np.any((t > 10.2) & (t < 15.8))
+
+
+def test_player_bad_bag_exit_2(ros_executable, colcon_install, tmp_path, bag30):
+    trunc = tmp_path / 'trunc.mcap'
+    src = [os.path.join(bag30, f) for f in os.listdir(bag30) if f.endswith('.mcap')][0]
+    data = Path(src).read_bytes()
+    trunc.write_bytes(data[: len(data) // 2])
+    env = installed_env(colcon_install)
+    for bag, words in ((trunc, 'truncated or corrupt'), (tmp_path / 'none', 'no such bag')):
+        p = subprocess.run([str(ros_executable('player')), '--ros-args', '-p', f'bag_path:={bag}'],
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+        assert p.returncode == 2, p.stdout + p.stderr
+        assert f'player: error: {bag}: ' in p.stderr and words in p.stderr
+        assert 'Traceback' not in p.stderr
+    p = subprocess.run([str(ros_executable('player')), '--ros-args', '-p', f'bag_path:={bag30}',
+                        '-p', 'rudder_unit:=grad'], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "rudder_unit" in p.stderr and 'Traceback' not in p.stderr
+
+
+def test_player_with_installed_params_file(ros_executable, colcon_install, tmp_path, bag30):
+    cfg = colcon_install / 'ship_ident' / 'share' / 'ship_ident' / 'config' / 'player.yaml'
+    assert cfg.is_file()
+    p = subprocess.run([str(ros_executable('player')), '--ros-args', '--params-file', str(cfg),
+                        '-p', f'bag_path:={bag30}', '-p', 'rate:=1000.0', '-p', 'start_offset_s:=20.0'],
+                       cwd=tmp_path, env=installed_env(colcon_install), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert 'published 101 estimated samples' in p.stdout + p.stderr    # 20.0 .. 30.0 s at 10 Hz
