@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO
+from ros_testing import REPO
 
 LAUNCH_FILES = sorted((REPO / 'launch').glob('*.launch.py'))
 EXPECTED = {'sim_identify.launch.py': {'simulator', 'identifier'},

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import REPO, installed_env, resolve_executable
+from ros_testing import REPO, installed_env, resolve_executable
 
 EXECUTABLES = ('simulator', 'player', 'identifier', 'predictor', 'ship-ident')
 ROS_DEPS = ('rclpy', 'geometry_msgs', 'sensor_msgs', 'std_msgs', 'nav_msgs', 'diagnostic_msgs', 'rosgraph_msgs')

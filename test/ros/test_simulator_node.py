@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import installed_env, ros_env
+from ros_testing import installed_env, ros_env
 from ship_ident.maneuvers import ManeuverRun, simulate
 
 HERE = Path(__file__).resolve().parent
@@ -89,10 +89,17 @@ def test_topics_match_the_core_with_clock(colcon_install, ros_executable, tmp_pa
              real_time_factor=20.0, publish_clock='true')
     n = 201                                                               # t = 0, 0.1, ..., 20.0
     sim, rec = _observe(ros_executable, colcon_install, tmp_path, p, n, clock=True)
-    assert [len(rec[k]) for k in ('state', 'rudder', 'odom', 'clock')] == [n, n, n, n]
+    assert [len(rec[k]) for k in ('state', 'rudder', 'odom')] == [n, n, n]
     for key in ('state', 'odom'):
         _check_stamps([_ns(m[0], m[1]) for m in rec[key]], 10.0, n)
-    _check_stamps([_ns(*c) for c in rec['clock']], 10.0, n)               # /clock = each sample's t
+    # /clock = each sample's t, published just before it. It is keep-last (a TimeSource needs only
+    # the latest), so on a loaded machine a few may be dropped: those that arrive are on the sample
+    # grid, increasing, and the last is the last sample's.
+    clock = np.array([_ns(*c) for c in rec['clock']])
+    grid = np.round(clock * 10.0 / 1e9)
+    assert len(clock) >= n // 2
+    assert np.all(np.abs(clock - np.round(grid / 10.0 * 1e9)) <= 1) and np.all(np.diff(clock) > 0)
+    assert clock[0] <= 10 * 1_000_000_000 and clock[-1] == 20 * 1_000_000_000
     core = simulate(ship='mariner', maneuver='zigzag', angle_deg=20.0, rate_hz=10.0, duration_s=20.0).to_array()
     assert core.shape == (n, 8)
     _check_against_core(rec, core)
@@ -101,7 +108,7 @@ def test_topics_match_the_core_with_clock(colcon_install, ros_executable, tmp_pa
 
 def test_noisy_random_maneuver_matches_the_stream_without_clock(colcon_install, ros_executable, tmp_path):
     # random excitation with Eq. 20 noise, 20 Hz, no /clock: the stream equals the core's ManeuverRun
-    ship = 'mariner'
+    ship = 'usv'
     p = dict(ship=ship, maneuver='random', angle_deg=20.0, rate_hz=20.0, duration_s=10.0, noise='nlv2',
              seed=7, real_time_factor=10.0, publish_clock='false')
     n = 201

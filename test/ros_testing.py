@@ -1,0 +1,57 @@
+"""Helpers shared by the tests (import them as ``from ros_testing import ...``).
+
+Every process that starts DDS keeps it on loopback: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+and a ``ROS_DOMAIN_ID`` private to this test session are set here, before anything imports rclpy,
+and passed on to every child process through :func:`ros_env`.
+"""
+import os
+import sys
+from pathlib import Path
+
+os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+os.environ.setdefault('SHIP_IDENT_TEST_DOMAIN', str(20 + os.getpid() % 80))
+os.environ['ROS_DOMAIN_ID'] = os.environ['SHIP_IDENT_TEST_DOMAIN']
+os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+
+REPO = Path(__file__).resolve().parents[1]
+VENV_BIN = Path(sys.executable).parent
+
+
+def ros_env(**extra) -> dict:
+    """Environment for a child process that may start DDS: loopback only, this session's domain."""
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_DOMAIN_ID'] = os.environ['ROS_DOMAIN_ID']
+    env['PATH'] = f'{VENV_BIN}{os.pathsep}{env.get("PATH", "")}'
+    env['PYTHONUNBUFFERED'] = '1'
+    env.update({k: str(v) for k, v in extra.items()})
+    return env
+
+
+def installed_env(install_dir: Path, **extra) -> dict:
+    """:func:`ros_env` plus what ``source install/setup.bash`` would set for this package."""
+    env = ros_env(**extra)
+    prefix = Path(install_dir) / 'ship_ident'
+    site = sorted(prefix.glob('lib/python3*/site-packages'))
+    if site:
+        env['PYTHONPATH'] = os.pathsep.join([str(site[0])] + [p for p in [env.get('PYTHONPATH')] if p])
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join([str(prefix)] + [p for p in [env.get('AMENT_PREFIX_PATH')] if p])
+    return env
+
+
+def resolve_executable(install_dir: Path, name: str) -> Path:
+    """Find ``name`` the way ``ros2 run ship_ident <name>`` does, via the ament index."""
+    from ament_index_python.packages import get_package_prefix
+    old = os.environ.get('AMENT_PREFIX_PATH')
+    os.environ['AMENT_PREFIX_PATH'] = str(install_dir / 'ship_ident')
+    try:
+        prefix = Path(get_package_prefix('ship_ident'))
+    finally:
+        if old is None:
+            del os.environ['AMENT_PREFIX_PATH']
+        else:
+            os.environ['AMENT_PREFIX_PATH'] = old
+    exe = prefix / 'lib' / 'ship_ident' / name
+    if not exe.is_file() or not os.access(exe, os.X_OK):
+        raise FileNotFoundError(f'{exe} is not an executable')
+    return exe
