@@ -122,10 +122,10 @@ class Context:
     _data: Dict[tuple, Trajectory] = dataclasses.field(default_factory=dict)
 
     def budget(self, label: str, table: str) -> Optional[float]:
-        """Training budget of a run: agents B (Table 2) or 0.75 B; mlp/lstm half of that."""
+        """Training budget of a run: agents B in Table 2, B/2 in the others; mlp and lstm half of that."""
         if label not in NEURAL:
             return None
-        b = self.budget_s * (1.0 if table == 'table2' else 0.75)
+        b = self.budget_s * (1.0 if table == 'table2' else 0.5)
         return b if label in AGENTS else 0.5 * b
 
     def wanted(self, labels: Sequence[str]) -> List[str]:
@@ -183,11 +183,14 @@ def train_run(ctx: Context, label: str, train_trajs: Sequence[Trajectory], table
 
     def cb(entry):
         e = {k: v for k, v in entry.items() if isinstance(v, (int, float)) and not isinstance(v, bool)}
-        if val is not None and 'val_rmse' not in e and m.ready:
-            # baselines do not log validation themselves: compute it here (exported weights)
+        if m.ready:
+            # baselines do not log these themselves: compute them here (from the exported weights)
             try:
-                res = evaluate(m, list(val), TRAIN_FRACTION, p_time_calls=0, do_free_run=False)
-                e['val_rmse'] = res['one_step']['rmse']['mean']
+                if val is not None and 'val_rmse' not in e:
+                    res = evaluate(m, list(val), TRAIN_FRACTION, p_time_calls=0, do_free_run=False)
+                    e['val_rmse'] = res['one_step']['rmse']['mean']
+                if 'train_cumulative_reward' not in e:
+                    e['train_cumulative_reward'] = cumulative_reward(m, train)
             except ShipIdentError:
                 pass
         curve.append(e)
@@ -461,16 +464,15 @@ def figures(ctx: Context) -> List[str]:
     curves = {k.split('/', 1)[1]: v for k, v in ctx.curves.items() if k.startswith('zigzag20_10Hz/')}
     if curves:
         fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
-        for lab, c in curves.items():
-            st = [e.get('step') for e in c]
-            cr = [e.get('train_cumulative_reward') for e in c]
-            vr = [e.get('val_rmse') for e in c]
-            if any(x is not None for x in cr):
-                ax[0].plot([s for s, x in zip(st, cr) if x is not None], [x for x in cr if x is not None], label=lab)
-            if any(x is not None for x in vr):
-                ax[1].plot([s for s, x in zip(st, vr) if x is not None], [x for x in vr if x is not None], label=lab)
+        colours = plt.rcParams['axes.prop_cycle'].by_key()['color']
+        for j, (lab, c) in enumerate(curves.items()):
+            for a, key in ((ax[0], 'train_cumulative_reward'), (ax[1], 'val_rmse')):
+                pts = [(e['step'], e[key]) for e in c if e.get('step') is not None and e.get(key) is not None]
+                if len(pts) >= 2:
+                    a.plot(*zip(*pts), color=colours[j % len(colours)], label=lab)
         pers = ctx.results['zigzag20_10Hz'].get('persistence')
         if pers:
+            ax[0].axhline(pers['info']['cum_reward'], color='k', ls='--', label='persistence')
             ax[1].axhline(pers['val']['one_step']['rmse']['mean'], color='k', ls='--', label='persistence')
         ax[0].set(xlabel='training step', ylabel='cumulative reward (Eq. 8, training set)', title='(a) cumulative reward')
         ax[0].set_yscale('symlog', linthresh=1.0)
@@ -579,7 +581,8 @@ def _fmt(x, fmt=None) -> str:
 
 def _cell(col: str, x) -> str:
     if 'R²' in col or 'skill' in col.lower():
-        return _fmt(x, '{:.4f}') if isinstance(x, (float, int)) and not isinstance(x, bool) else _fmt(x)
+        num = isinstance(x, (float, int)) and not isinstance(x, bool)
+        return _fmt(x, '{:.4f}') if num and abs(x) < 10 else _fmt(x)
     if col == 'T-time':
         return _fmt(x, '{:.1f} s') if isinstance(x, (float, int)) else _fmt(x)
     if 'ψ' in col or 'Pos' in col:

@@ -21,7 +21,7 @@ def register(sub):
                     'table), a KVLCC2 real-data table, and Figs. 5-7 as PNG.')
     p.add_argument('--budget-s', type=float, default=None, metavar='S',
                    help='training budget of each agent in Table 2, in seconds (default 120; --quick: 6); '
-                        'other tables use 0.75 of it, mlp and lstm half of the agents\'')
+                        'the other tables half of it; mlp and lstm half of the agents\'')
     p.add_argument('--out', default='results/reproduce', metavar='DIR', help='output folder (default: results/reproduce)')
     p.add_argument('--quick', action='store_true', help='a few-minute smoke run (small budgets)')
     p.add_argument('--tables', nargs='+', default=['2', '3', '4', '5', 'kvlcc2'], metavar='T',
