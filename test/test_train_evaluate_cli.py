@@ -107,3 +107,35 @@ def test_cli_subprocess_lists_methods(csvs):
     assert p.returncode == 0
     for name in ('persistence', 'arx', 'poly3', 'mlp', 'lstm'):
         assert name in p.stdout
+
+
+def test_hsva_reader_conventions():
+    import os
+    from ship_ident import reproduction as rp
+    path = os.path.join(rp.KVLCC2_DIR_DEFAULT, 'hsva', rp.HSVA_TRAIN)
+    if not os.path.isfile(path):
+        pytest.skip('KVLCC2 data not available')
+    tr = rp.read_hsva(path)
+    assert tr.dt == pytest.approx(0.05)
+    assert tr.u[0] == pytest.approx(1.179, abs=0.01) and abs(tr.v[0]) < 0.01
+    # our convention: positive rudder turns the ship to starboard (positive r some seconds later)
+    k = 20
+    assert np.corrcoef(tr.delta[:-k], tr.r[k:])[0, 1] > 0.3
+    # r is the heading rate
+    assert np.corrcoef(np.gradient(tr.psi, tr.t), tr.r)[0, 1] > 0.99
+
+
+def test_reproduction_smoke(tmp_path):
+    from ship_ident import reproduction as rp
+    ctx = rp.Context(budget_s=1.0, out=str(tmp_path), methods=['poly3'], save_models=False, log=lambda s: None)
+    res = rp.run(ctx, tables=['2', '3'], figs=False)
+    t2 = res['tables']['2']
+    labels = [r[0] for r in t2['rows']]
+    assert labels[:3] == ['paper: LSTM', 'paper: Improved DDPG', 'paper: Improved PER-DDPG']
+    assert labels[3:] == ['persistence', 'poly3']
+    pers = ctx.results['zigzag20_10Hz']['persistence']['val']
+    assert pers['skill'] == 0.0 and 1e-3 < pers['one_step']['rmse']['mean'] < 2e-3   # issue 3: ≈ 0.0013
+    assert ctx.results['zigzag20_10Hz']['poly3']['val']['skill'] > 0.9
+    text = (tmp_path / 'tables.md').read_text()
+    assert 'Table 2.' in text and 'Table 3.' in text
+    json.loads((tmp_path / 'results.json').read_text())
