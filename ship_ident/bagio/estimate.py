@@ -12,19 +12,27 @@ Conventions (REP 103/145 in the bag, Fossen NED/FRD in the core, see ship_ident.
   window of one grid interval centred on the grid time (the decimation's anti-alias filter: no lag,
   it averages the AHRS noise down by sqrt(imu_rate/rate)).
 * **Yaw rate**: r = -omega_z (FLU z up -> FRD z down), averaged over the same window.
-* **Body velocities**: a linear Kalman filter with state ``[x_N, y_E, u, v]``: the body velocities
-  are random walks (white acceleration of density ``accel_noise``), the position integrates them
-  rotated by the measured heading, ``x' = u cos psi - v sin psi``, ``y' = u sin psi + v cos psi``
-  (Fossen 2011, Eq. 2.40, 3-DOF); the GPS measures the position with ``gps_sigma_m``. Modelling
-  the velocity in the *body* frame is what makes the filter work on a zigzag: u, v change slowly
-  while the earth-fixed velocity turns with the heading, so a constant-velocity model in the earth
-  frame would need a much shorter memory (more noise) or would lag the turns. Offline
-  (``causal=False``, what ``ship-ident extract`` does) the Rauch-Tung-Striebel smoother runs
-  backwards over the filtered states: a zero-lag, two-sided estimate. The forward filter alone
-  (``causal=True``) is what a live node can compute; it lags: its velocity estimate behaves like a
-  first-order low-pass of time constant ~ sqrt(2) (sigma_gps/accel_noise)^(1/2) ~ 6 s for the
-  defaults (steady-state Kalman gain of a random walk observed through its integral), measured in
-  benchmarks/bags.py.
+* **Body velocities**: a linear Kalman filter (the heading, yaw rate and accelerations are known
+  inputs) with state ``[x_N, y_E, u, v, b_x, b_y]``: position integrates the body velocity rotated
+  by the measured heading, ``x' = u cos psi - v sin psi``, ``y' = u sin psi + v cos psi`` (Fossen
+  2011, Eq. 2.40, 3-DOF); the body velocity integrates the IMU's horizontal specific force
+  (accelerometer rotated into the level frame with the IMU's full orientation, then into the
+  heading's axes) with the rigid-body coupling, ``u' = f_x - b_x + r v``, ``v' = f_y - b_y - r u``
+  (Fossen 2011, Eq. 6.9: a_x = u' - v r, a_y = v' + u r for a level accelerometer at the origin);
+  ``b`` are accelerometer biases (random walks). The accelerometer's white noise (``accel_noise``)
+  is the process noise; the GPS (``gps_sigma_m``) measures the position. This is the standard
+  loosely coupled GPS/INS filter reduced to the horizontal plane: the accelerometer carries the
+  fast changes of u and v, the GPS removes the drift, so the filter needs no long averaging window
+  (a GPS-only filter of the 1 m / 5 Hz fixes cannot reach 0.05 m/s on a zigzag: averaging long
+  enough lags the turns). Without accelerations in the IMU (covariance[0] = -1 or all zeros) the
+  filter falls back to u, v as random walks of density ``no_accel_noise`` (GPS only; worse, ~0.1
+  m/s). Offline (``causal=False``, what ``ship-ident extract`` does) the Rauch-Tung-Striebel
+  smoother runs backwards over the filtered states: a zero-lag, two-sided estimate. The forward
+  filter alone (``causal=True``) is what a live node can compute: it converges in about 10 s from
+  the start and then lags the truth by some 0.2-0.6 s on v (benchmarks/bags.py measures it).
+  The antenna's and the IMU's lever arms are neglected (both assumed at the body origin).
+* **Gyro bias**: offline, the mean gyro bias over the bag is (integral of r - change of heading) /
+  duration, removed from r (``estimate_gyro_bias``; bags of 30 s or more; not in causal mode).
 * **Rudder**: ``rudder_mode='hold'`` (default) takes the last reading at or before the grid time
   (what a causal consumer sees, and the indicator is read faster than the grid); ``'interp'``
   interpolates linearly between the readings around it (offline only).

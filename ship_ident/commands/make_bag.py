@@ -67,11 +67,13 @@ def make_bag(ship='usv', maneuver='zigzag', angle=15.0, heading=None, duration=1
     msgs = sensor_messages(samples, gps_topic=topics[0], imu_topic=topics[1], rudder_topic=topics[2],
                            rudder_type=rudder_type)
     path = write_messages(out, msgs, storage=storage, overwrite=force)
-    truth = truth_hi.slice(0, None)
     idx = np.arange(0, len(truth_hi), int(round(step)))
     truth = type(truth_hi).from_array(truth_hi.to_array()[idx], source=truth_hi.source)
     if truth_path:
         write_csv(truth_path, truth)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(truth_path, 0o666 & ~umask)      # the temporary file's 0600 would stay otherwise
     return path, truth, samples
 
 
