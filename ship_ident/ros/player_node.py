@@ -44,8 +44,8 @@ Timing. Event k (a raw message at its log time, a sample at its grid time) is du
 publishes at most ``max_samples_per_s`` samples per wall second, and every 20 samples waits (at
 most 1 s) until the reliable subscribers have acknowledged them. ``start_offset_s`` skips the
 first seconds of the bag; ``loop`` replays it again and again, each pass shifted in time by the
-bag's length plus 1 s, so that stamps and /clock keep increasing (the 1 s is a gap no transition
-bridges). Without ``loop`` the node exits with status 0 after the last message (having waited at
+bag's length plus 1 s (rounded up to whole grid intervals), so that stamps and /clock keep
+increasing and the samples stay on the grid (the 1 s is a gap no transition bridges). Without ``loop`` the node exits with status 0 after the last message (having waited at
 most 2 s for acknowledgements). A bad bag or parameter is one error line and exit status 2.
 """
 import copy
@@ -250,7 +250,10 @@ class PlayerNode(Node):
         self.events = events
         self.n_samples = sum(1 for e in events if e[1] == 1)
         self.t_first = events[0][0]
-        self.period_ns = events[-1][0] - events[0][0] + _LOOP_GAP_NS
+        # a pass is shifted by the bag's length + 1 s, rounded up to whole grid intervals
+        dt_ns = int(round(NS / self.settings.rate_hz))
+        span = events[-1][0] - events[0][0] + _LOOP_GAP_NS
+        self.period_ns = -(-span // dt_ns) * dt_ns
 
     # -- start and pacing -----------------------------------------------------------------------
 

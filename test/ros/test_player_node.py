@@ -158,3 +158,43 @@ def test_player_with_installed_params_file(ros_executable, colcon_install, tmp_p
                        cwd=tmp_path, env=installed_env(colcon_install), capture_output=True, text=True, timeout=60)
     assert p.returncode == 0, p.stdout + p.stderr
     assert 'published 101 estimated samples' in p.stdout + p.stderr    # 20.0 .. 30.0 s at 10 Hz
+
+
+def test_player_loops_with_increasing_stamps(ros_executable, colcon_install, tmp_path, bag30):
+    import signal
+    res = extract(bag30)
+    first = int(np.searchsorted(res.grid_ns, T0_NS + 20 * NS))
+    per_pass = len(res.grid_ns) - first                     # 20.0 .. 30.0 s: 101 samples
+    out = tmp_path / 'observed.json'
+    obs = subprocess.Popen([sys.executable, str(HERE / 'observer_player.py'), str(out), '--count',
+                            str(2 * per_pass + 10), '--timeout', '40'],
+                           cwd=tmp_path, env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    pl = subprocess.Popen([str(ros_executable('player')), '--ros-args', '-p', f'bag_path:={bag30}',
+                           '-p', 'wait_for_subscribers_s:=20.0', '-p', 'rate:=50.0', '-p', 'loop:=true',
+                           '-p', 'start_offset_s:=20.0', '-p', 'log_period_s:=0.0'],
+                          cwd=tmp_path, env=installed_env(colcon_install), stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        o_out, o_err = obs.communicate(timeout=60)
+        assert obs.returncode == 0, o_out + o_err
+        assert pl.poll() is None, 'the looping player stopped by itself'
+        pl.send_signal(signal.SIGINT)
+        p_out, p_err = pl.communicate(timeout=20)
+    finally:
+        for p in (obs, pl):
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    assert pl.returncode == 0 and 'Traceback' not in p_err, p_err
+    rec = json.loads(out.read_text())
+    st = np.array([_ns(m[0], m[1]) for m in rec['state']])
+    assert np.all(np.diff(st) > 0)
+    one = res.grid_ns[first:]
+    assert np.array_equal(st[:per_pass], one)
+    shift = st[per_pass] - st[0]
+    assert shift % (NS // 10) == 0 and shift >= (one[-1] - one[0]) + NS          # on the grid, 1 s gap at least
+    assert np.array_equal(st[per_pass:2 * per_pass], one + shift)
+    u = np.array([m[3] for m in rec['state']])
+    assert np.array_equal(u[:per_pass], u[per_pass:2 * per_pass])
+    ck = [_ns(*c) for c in rec['clock']]
+    assert all(b > a for a, b in zip(ck, ck[1:]))
