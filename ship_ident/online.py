@@ -30,9 +30,14 @@ stamp ``t`` following the last paired state (stamp ``t0``) of the same segment:
   (``segments`` counter): what was learned is kept, pairing restarts in the new segment.
   The state that opened the segment gets no prediction (it was judged before it was confirmed).
 
-The rudder (``std_msgs/Float64`` carries no stamp) is held from message to message. Its age is
-measured on the state stream's own clock, so it does not matter whether the node runs on wall or
-simulated time: a rudder message is dated by the stamp of the latest state received before it.
+The rudder (``std_msgs/Float64`` carries no stamp) is held from message to message, as a control
+loop would hold it. Each state is paired with the rudder that was held when the state was
+*published*: the latest rudder whose publication time (the DDS source timestamp the node passes as
+``src``) precedes the state's. So the pairing does not depend on the order in which a busy node
+happens to process its two subscriptions (a node that fell behind may find a second of rudders
+queued ahead of the states); without publication times the arrival order stands in. The rudder's
+age is measured on the state stream's own clock, so it does not matter whether the node runs on wall
+or simulated time: a rudder is dated by the stamp of the latest state published before it.
 At a state of stamp ``t`` the held rudder is *stale* when ``t - date > rudder_timeout``; the default
 ``rudder_timeout = 0`` means 2.5·dt, i.e. the rudder must have been refreshed since the state
 before last (one lost rudder message at the state rate is tolerated, two are not). A state with a
@@ -75,6 +80,7 @@ REJECTION_REASONS = ('nonfinite', 'out_of_range', 'zero_stamp', 'duplicate', 'ou
 U_MAX = 100.0        # m/s   (|u|, |v|): no ship moves at 200 knots
 R_MAX = 10.0         # rad/s (|r|): about 570 deg/s
 DELTA_MAX = math.pi / 2
+_HISTORY = 256       # rudders / state source times remembered for the pairing (bounded)
 
 
 class OnlineError(ShipIdentError):
@@ -123,17 +129,21 @@ class TransitionFormer:
         self.n_states = 0
         self.n_rudders = 0
         self.n_transitions = 0
+        self._seq = 0.0
         self.reset_stream()
 
     def reset_stream(self) -> None:
         """Forget the stream position (not the counters, not dt)."""
-        self._rudder: Optional[float] = None
-        self._rudder_date: Optional[float] = None     # latest state stamp when the rudder arrived
+        self._rudders: deque = deque(maxlen=_HISTORY)   # (source time, value), in arrival order
+        self._states_src: deque = deque(maxlen=_HISTORY)  # (source time, stamp) of accepted states
+        self._cur_rudder: Optional[float] = None      # the rudder chosen for the state being judged
+        self._cur_date: Optional[float] = None        # and its date (a state stamp), None = fresh
         self._last_t: Optional[float] = None           # latest state stamp accepted in this segment
         self._anchor: Optional[Tuple[float, np.ndarray]] = None   # last state that can start a pair
         self._pending: Optional[Tuple[float, np.ndarray, bool]] = None  # candidate start of a segment
         self._intervals: List[float] = []
         self._est_last_t: Optional[float] = None
+        self._cur_src = 0.0
 
     @property
     def dt_known(self) -> bool:
@@ -147,14 +157,24 @@ class TransitionFormer:
 
     @property
     def rudder(self) -> Optional[float]:
-        return self._rudder
+        """The latest rudder angle received (rad), None before any."""
+        return self._rudders[-1][1] if self._rudders else None
+
+    def _src(self, src) -> float:
+        # publication time of a message; without one, the arrival order stands in for it
+        if src:
+            self._seq = float(src)
+        else:
+            self._seq += 1e-3
+        return self._seq
 
     def _count(self, reason: str) -> None:
         self.counts[reason] = self.counts.get(reason, 0) + 1
 
     # -- inputs -------------------------------------------------------------------------------
-    def on_rudder(self, delta: float) -> bool:
-        """Hold a new rudder angle (rad, core convention). Returns False (and counts) if rejected."""
+    def on_rudder(self, delta: float, src: Optional[float] = None) -> bool:
+        """Hold a new rudder angle (rad, core convention), published at ``src`` (see :meth:`on_state`).
+        Returns False (and counts) if rejected."""
         try:
             delta = float(delta)
         except (TypeError, ValueError):
@@ -167,19 +187,46 @@ class TransitionFormer:
             self._count('rudder_out_of_range')
             return False
         self.n_rudders += 1
-        self._rudder = delta
-        self._rudder_date = self._last_t
+        self._rudders.append((self._src(src), delta))
+        return True
+
+    def _choose_rudder(self, src: float) -> bool:
+        """The rudder held when the state was published: the latest one published before it."""
+        rs = self._rudders
+        chosen = None
+        for i in range(len(rs) - 1, -1, -1):
+            if rs[i][0] <= src:
+                chosen = i
+                break
+        if chosen is None:
+            return False
+        r_src, value = rs[chosen]
+        for _ in range(chosen):          # older ones can serve no later state
+            rs.popleft()
+        # date: the stamp of the latest state published before this rudder
+        date = None
+        ss = self._states_src
+        for i in range(len(ss) - 1, -1, -1):
+            if ss[i][0] < r_src:
+                date = ss[i][1]
+                break
+        if date is None and len(ss) == ss.maxlen and ss[0][0] >= r_src:
+            date = -math.inf             # older than every state remembered: stale
+        self._cur_rudder, self._cur_date = value, date
         return True
 
     def _rudder_fresh(self, t: float) -> bool:
-        if self._rudder_date is None:      # arrived before any state of this segment: fresh
+        if self._cur_date is None:       # published before any state of this segment: fresh
             return True
-        age = t - self._rudder_date
+        age = t - self._cur_date
         return age <= self.rudder_timeout + 1e-9 * max(1.0, abs(t))
 
-    def on_state(self, t: float, u: float, v: float, r: float) -> StateEvent:
+    def on_state(self, t: float, u: float, v: float, r: float, src: Optional[float] = None) -> StateEvent:
+        """Judge one state (stamp ``t`` s, ``u, v, r`` SI FRD); ``src``: its publication time (any
+        clock shared with the rudder's, e.g. the DDS source timestamp in ns), None = arrival order."""
         self.n_states += 1
         ev = StateEvent(t=float(t))
+        src = self._src(src)
         vals = (t, u, v, r)
         if not all(math.isfinite(x) for x in vals):
             self._count('nonfinite')
@@ -193,10 +240,11 @@ class TransitionFormer:
             self._count('zero_stamp')
             ev.reason = 'zero_stamp'
             return ev
-        if self._rudder is None:
+        if not self._choose_rudder(src):
             self._count('no_rudder')
             ev.reason = 'no_rudder'
             return ev
+        self._cur_src = src
 
         if not self.dt_known:
             return self._estimate_dt(ev, u, v, r)
@@ -216,7 +264,7 @@ class TransitionFormer:
 
     # -- helpers ------------------------------------------------------------------------------
     def _state(self, u, v, r) -> np.ndarray:
-        return np.array([u, v, r, self._rudder], dtype=float)
+        return np.array([u, v, r, self._cur_rudder], dtype=float)
 
     def _estimate_dt(self, ev: StateEvent, u, v, r) -> StateEvent:
         t = ev.t
@@ -239,11 +287,11 @@ class TransitionFormer:
 
     def _back_jump(self, ev: StateEvent, u, v, r) -> StateEvent:
         t = ev.t
-        # the rudder held now may be dated on the old segment's clock; it is judged again when the
-        # segment is confirmed (re-dated to the segment's first stamp)
+        # the rudder's date is on the old segment's clock: the new segment's rudders are judged
+        # from its own states on
         fresh = True
         if self._pending is not None:
-            pt, ps, pfresh = self._pending
+            pt, ps, pfresh, psrc = self._pending
             d = t - pt
             if 0 < d <= self.gap_factor * self.dt:
                 # sustained: a new segment starting at the pending state
@@ -251,14 +299,15 @@ class TransitionFormer:
                 self._count('segments')
                 self._last_t = pt
                 self._anchor = (pt, ps) if pfresh else None
-                # the rudder was dated on the old segment's clock: re-date it on the new one
-                self._rudder_date = pt
+                self._states_src.clear()
+                self._states_src.append((psrc, pt))
+                self._cur_date = None if self._cur_date is None or self._cur_date == -math.inf else pt
                 ev.new_segment = True
                 return self._accept(ev, u, v, r)
             # not a continuation of the candidate: the candidate was a single late message;
             # this one becomes the new candidate
             self._count('out_of_order')
-        self._pending = (t, self._state(u, v, r), fresh)
+        self._pending = (t, self._state(u, v, r), fresh, self._cur_src)
         ev.reason = 'out_of_order'    # provisional: counted when resolved (see above / on_state)
         return ev
 
@@ -269,7 +318,14 @@ class TransitionFormer:
         ev.predict = True
         fresh = self._rudder_fresh(t)
         anchor = self._anchor
+        prev = self._last_t
         self._last_t = t
+        self._states_src.append((self._cur_src, t))
+        gap = prev is not None and t - prev > self.gap_factor * self.dt
+        if gap:                          # a gap in the stream: nothing is paired across it
+            self._count('gap')
+            ev.reason = 'gap'
+            anchor = None
         if not fresh:
             self._count('stale_rudder')
             ev.reason = 'stale_rudder'
@@ -283,7 +339,7 @@ class TransitionFormer:
             self._count('decimated')
             ev.reason = 'decimated'
             return ev
-        if d > self.gap_factor * self.dt:
+        if d > self.gap_factor * self.dt:    # (after decimated states: the anchor is older than prev)
             self._count('gap')
             ev.reason = 'gap'
             self._anchor = (t, s)
@@ -791,6 +847,14 @@ class OnlineIdentifier:
             if 'warmup' in fields:
                 hp.setdefault('warmup', c.warmup_samples)   # the agent fits its scaler on the same warm-up
             self.agent_hyperparameters = hp
+            if self.agent is None:
+                # Build one instance now: the first one imports what its optimiser needs (torch's
+                # Adam pulls in torch._dynamo: 1.4 s measured), which must not happen later on the
+                # subscription path, at the first weight sync. It also validates the hyperparameters.
+                try:
+                    self._agent_cls(seed=c.seed, **hp)
+                except (MethodError, TypeError, ValueError) as exc:
+                    raise OnlineError(f'{c.agent}: {exc}') from None
             if start_trainer:
                 self.trainer = Trainer(c.agent, seed=c.seed, hyperparameters=hp,
                                        initial=agent_initial, updates_per_sample=c.updates_per_sample,
@@ -830,11 +894,11 @@ class OnlineIdentifier:
         return self.former.dt
 
     # -- inputs -------------------------------------------------------------------------------
-    def on_rudder(self, delta: float) -> bool:
-        return self.former.on_rudder(delta)
+    def on_rudder(self, delta: float, src: Optional[float] = None) -> bool:
+        return self.former.on_rudder(delta, src)
 
-    def on_state(self, t: float, u: float, v: float, r: float) -> Optional[Prediction]:
-        ev = self.former.on_state(t, u, v, r)
+    def on_state(self, t: float, u: float, v: float, r: float, src: Optional[float] = None) -> Optional[Prediction]:
+        ev = self.former.on_state(t, u, v, r, src)
         if ev.transition is not None:
             s_prev, s = ev.transition
             if self._pending_t == ev.prev_t:

@@ -282,3 +282,35 @@ def test_bad_config():
         OnlineIdentifier(OnlineConfig(agent='no-such-method'))
     with pytest.raises(OnlineError):
         TransitionFormer(dt=-1.0)
+
+
+@pytest.mark.parametrize('rudder_first', [True, False])
+def test_rudder_chosen_by_publication_time_not_processing_order(rudder_first):
+    """A node that fell behind processes a burst of rudders before the states they interleave with."""
+    n = 12
+    pub = []   # (src, kind, k): rudder k = 0.01 k, state k at t = 1 + 0.1 k
+    for k in range(n):
+        r_src, s_src = (1000 + 10 * k, 1005 + 10 * k) if rudder_first else (1005 + 10 * k, 1000 + 10 * k)
+        pub += [(r_src, 'r', k), (s_src, 's', k)]
+    f = TransitionFormer(dt=DT)
+    # processing order: every rudder first, then every state
+    for src, kind, k in sorted(pub, key=lambda p: (p[1] != 'r', p[0])):
+        if kind == 'r':
+            f.on_rudder(0.01 * k, src=src)
+    events = [f.on_state(1.0 + DT * k, 5.0, 0.0, 0.0, src=src) for src, kind, k in sorted(pub) if kind == 's']
+    lag = 0 if rudder_first else 1      # state published before its own rudder holds the previous one
+    for k, ev in enumerate(events):
+        if k < lag:
+            assert ev.reason == 'no_rudder'
+        else:
+            assert ev.s[3] == pytest.approx(0.01 * (k - lag)), k
+    assert len(pairs(events)) == n - 1 - lag and f.counts['stale_rudder'] == 0
+
+
+def test_rudder_history_is_bounded():
+    f = TransitionFormer(dt=DT)
+    for k in range(10_000):
+        f.on_rudder(0.1, src=k)
+    assert len(f._rudders) <= 256
+    f.on_state(1.0, 5.0, 0.0, 0.0, src=10_000)
+    assert len(f._rudders) == 1

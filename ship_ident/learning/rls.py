@@ -22,8 +22,11 @@ Scaling: the MaxAbs scale of each input column is kept current (it grows, with a
 when a larger value arrives). Because the model is linear in the features and each monomial scales
 by the product of its columns' scales, a change of scale is applied *exactly* to Theta and P
 (Theta_i <- Theta_i * c_i(s') / c_i(s) per output scale ratio, P <- D P D), so what was learned
-stays valid: the estimate is the one the same recursion would give in SI units, computed in
-well-conditioned normalised units.
+stays valid. The first scale is fitted on the first ``min_samples`` transitions (buffered, then
+learned), widened by ``headroom``: fitted on the very first sample of a ship going straight, the
+sway and yaw scales would be ~1e-5 of their later values, and the exact rescalings that follow
+(cubic monomials: factors up to 1e15) leave P too ill-conditioned for float64 — measured: a window
+skill of -0.6 over the first minute of a zigzag, against 0.98 with this warm-up (docs/online.md).
 """
 from __future__ import annotations
 
@@ -48,9 +51,10 @@ DEFAULTS = {
     'p0': 1.0e4,
     # bounded-trace anti-wind-up: no forgetting while trace(P) > max_trace (= m * p0, the prior's trace).
     'max_trace': 35 * 1.0e4,
-    # headroom of the MaxAbs scale when it grows, so that it is rescaled rarely.
-    'headroom': 1.25,
-    # transitions seen before predict() gives the model's prediction (2 per coefficient).
+    # headroom of the MaxAbs scale (first fit and growth), so that it is rescaled rarely; 2 measured
+    # best of 1.25/2/4 on the Mariner zigzag stream (docs/online.md).
+    'headroom': 2.0,
+    # transitions buffered to fit the first scale on; predict() works from then on (2 per coefficient).
     'min_samples': 70,
 }
 
@@ -117,12 +121,13 @@ class RLS(Method):
             raise MethodError(f'rls: max_trace must be > 0, got {self.max_trace}')
         if not 1.0 <= self.headroom <= 10.0:
             raise MethodError(f'rls: headroom must be in [1, 10], got {self.headroom}')
-        if self.min_samples < 0:
-            raise MethodError(f'rls: min_samples must be >= 0, got {self.min_samples}')
+        if not 1 <= self.min_samples <= 100_000:
+            raise MethodError(f'rls: min_samples must be in [1, 100000], got {self.min_samples}')
         self.theta = np.zeros((N_FEATURES, N_OUT))
         self.P = np.eye(N_FEATURES) * self.p0
         self.n_seen = 0
         self.n_rescales = 0
+        self._buffer = []          # the first transitions, until the scale is fitted on them
 
     def hyperparameters(self) -> dict:
         return {'forgetting': self.forgetting, 'p0': self.p0, 'max_trace': self.max_trace,
@@ -171,6 +176,21 @@ class RLS(Method):
 
     def observe(self, s: np.ndarray, s_next: np.ndarray) -> None:
         s, s_next = self._check_pair(s, s_next)
+        if self.scaler.scale is None:
+            self._buffer.append((s, s_next))
+            if len(self._buffer) < self.min_samples:
+                return
+            X = np.array([b[0] for b in self._buffer] + [np.concatenate([b[1][:N_OUT], b[0][N_OUT:]])
+                                                          for b in self._buffer])
+            m = np.max(np.abs(X), axis=0)
+            self.scaler = MaxAbsScaler(np.where(m > 0, m * self.headroom, 1.0))
+            buf, self._buffer = self._buffer, []
+            for a, b in buf:
+                self._learn(a, b)
+            return
+        self._learn(s, s_next)
+
+    def _learn(self, s: np.ndarray, s_next: np.ndarray) -> None:
         self._update_scale(s)
         self._update_scale(np.concatenate([s_next[:N_OUT], s[N_OUT:]]))
         sc = self.scaler.scale
@@ -208,7 +228,7 @@ class RLS(Method):
 
     @property
     def ready(self) -> bool:
-        return self.scaler.fitted and self.n_seen >= self.min_samples
+        return self.scaler.fitted
 
     # -- prediction ---------------------------------------------------------------------------
     def predict(self, s: np.ndarray) -> np.ndarray:
@@ -216,7 +236,7 @@ class RLS(Method):
         if s.shape[-1] != N_IN:
             raise MethodError(f'rls: predict expects states of 4 values, got shape {s.shape}')
         if not self.scaler.fitted:
-            raise MethodError('rls: predict called before any transition was observed')
+            raise MethodError(f'rls: predict called before {self.min_samples} transitions were observed')
         sc = self.scaler.scale
         phi = poly3_features(s / sc)
         return s[..., :N_OUT] + (phi @ self.theta) * sc[:N_OUT]
