@@ -198,3 +198,46 @@ def test_player_loops_with_increasing_stamps(ros_executable, colcon_install, tmp
     assert np.array_equal(u[:per_pass], u[per_pass:2 * per_pass])
     ck = [_ns(*c) for c in rec['clock']]
     assert all(b > a for a, b in zip(ck, ck[1:]))
+
+
+def test_player_identifier_chain_learns(ros_executable, colcon_install, tmp_path):
+    """The installed player replays the 15/15 training bag (looping, 5x real time) into the installed
+    identifier; from a third process, /diagnostics must show the agent's window RMSE below
+    persistence's (skill > 0) over at least 200 transitions."""
+    import signal
+    bag = Path(__file__).resolve().parents[2] / 'bags' / 'usv_zigzag15_train'
+    out = tmp_path / 'diag.json'
+    env = installed_env(colcon_install)
+    obs = subprocess.Popen([sys.executable, str(HERE / 'observer_player_identifier.py'), str(out),
+                            '--timeout', '100', '--min-n', '200'],
+                           cwd=tmp_path, env=ros_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ident = subprocess.Popen([str(ros_executable('identifier'))], cwd=tmp_path, env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    player = subprocess.Popen([str(ros_executable('player')), '--ros-args', '-p', f'bag_path:={bag}',
+                               '-p', 'rate:=5.0', '-p', 'loop:=true', '-p', 'wait_for_subscribers_s:=30.0',
+                               '-p', 'log_period_s:=0.0'],
+                              cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs = (player, ident, obs)
+    try:
+        o_out, o_err = obs.communicate(timeout=130)
+        for p in (player, ident):
+            assert p.poll() is None, f'{p.args[0]} stopped early: ' + p.communicate()[1][-3000:]
+            p.send_signal(signal.SIGINT)
+        errs = [p.communicate(timeout=30)[1] for p in (player, ident)]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.communicate()
+    rec = json.loads(out.read_text())
+    last = rec['diagnostics'][-1] if rec['diagnostics'] else {}
+    assert obs.returncode == 0, f'the agent did not beat persistence: last diagnostics {last}\n{o_err}\n{errs}'
+    d = rec['learned']
+    agent = d['agent']
+    assert float(d[f'{agent}.skill']) > 0 and float(d[f'{agent}.n']) >= 200
+    rmse = float(d[f'{agent}.rmse.mean_norm'])
+    print(f'\n{agent}: window RMSE {rmse:.4g} (normalised), persistence {rmse / (1 - float(d[f"{agent}.skill"])):.4g}, '
+          f'skill {float(d[f"{agent}.skill"]):.3f} over {d[f"{agent}.n"]} transitions after {d["transitions"]}; '
+          f'rls skill {d.get("rls.skill")}')
+    for e in errs:
+        assert 'Traceback' not in e, e
