@@ -9,8 +9,10 @@ from hypothesis import given, strategies as st
 
 from ship_ident.ros import conversions as cv
 
-finite = st.floats(min_value=-1e4, max_value=1e4, allow_nan=False, allow_infinity=False)
-angles = st.floats(min_value=-20.0, max_value=20.0, allow_nan=False, allow_infinity=False)
+finite = st.floats(min_value=-1e4, max_value=1e4, allow_nan=False, allow_infinity=False,
+                   allow_subnormal=False)  # torch may set flush-to-zero in this process
+angles = st.floats(min_value=-20.0, max_value=20.0, allow_nan=False, allow_infinity=False,
+                   allow_subnormal=False)  # torch may set flush-to-zero in this process
 
 
 def _wrap(a):
@@ -143,7 +145,7 @@ def test_heading_through_quaternion_round_trip(psi):
     assert abs(_wrap(back - psi)) < 1e-9
 
 
-@given(st.floats(min_value=0.0, max_value=1e6, allow_nan=False))
+@given(st.floats(min_value=0.0, max_value=1e6, allow_nan=False, allow_subnormal=False))
 def test_stamp_round_trip(t):
     sec, nsec = cv.sec_to_stamp_fields(t)
     assert 0 <= nsec < 1_000_000_000
