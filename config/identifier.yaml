@@ -1,0 +1,21 @@
+# Parameters of the `identifier` node: its declared defaults (the working defaults), repeated here.
+#   ros2 run ship_ident identifier --ros-args --params-file $(ros2 pkg prefix ship_ident)/share/ship_ident/config/identifier.yaml
+# Topics (relative, remappable): ship/state, ship/rudder, ship/odom in; ship/prediction, /diagnostics out.
+# Services: ~/save, ~/reset (std_srvs/Trigger). See ship_ident/ros/identifier_node.py and docs/online.md.
+identifier:
+  ros__parameters:
+    dt: 0.0                  # transition interval (s); 0 = the stream's median interval (or the resumed model's)
+    warmup_samples: 500      # transitions before the agent fixes its scaler and before publishing
+    updates_per_sample: 0.0  # agent updates per transition; 0 = as many as the training worker can
+    method: per-ddpg         # published: per-ddpg | rls | best (lower window RMSE, with hysteresis)
+    agent: per-ddpg          # trained online: per-ddpg | per-ddpg-faithful | ddpg | none
+    hyperparameters: '{}'    # agent hyperparameter overrides, a JSON object, e.g. '{"buffer_size": 100000}'
+    rls_forgetting: 0.9995   # RLS forgetting factor (memory ~ 1/(1 - lambda) samples)
+    model_path: ''           # model directory to save to and resume from ('' = no saving); RLS: <model_path>-rls
+    save_period_s: 60.0      # wall seconds between saves
+    diagnostics_window: 600  # transitions in the sliding window of the /diagnostics metrics
+    rudder_timeout: 0.0      # a rudder older than this (s) is stale; 0 = 2.5 dt
+    seed: 0                  # agent seed
+    trainer: process         # process | thread: where the agent trains
+    sync_period_s: 1.0       # wall seconds between weight syncs from the training worker
+    qos_depth: 100           # keep-last depth of the best-effort input subscriptions
