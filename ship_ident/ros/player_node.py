@@ -3,10 +3,11 @@
 
 ``ros2 run ship_ident player --ros-args -p bag_path:=bags/usv_zigzag_15 -p rate:=5.0``
 
-At start-up the node reads the whole bag (rosbag2 mcap/sqlite3 directory, bare ``.mcap`` file or
-ROS 1 ``.bag``; :mod:`ship_ident.bagio.read`) and runs the extraction of ``ship-ident extract``
-with the same settings (:mod:`ship_ident.bagio.estimate`; every setting is a parameter of the same
-name). It then replays the bag's timeline, scaled by ``rate``:
+At start-up the node reads the bag (rosbag2 mcap/sqlite3 directory, bare ``.mcap`` file or ROS 1
+``.bag``; :mod:`ship_ident.bagio.read`) and runs the extraction of ``ship-ident extract`` with the
+same settings (:mod:`ship_ident.bagio.estimate`; every setting is a parameter of the same name),
+which keeps only arrays of numbers. It then replays the bag's timeline, scaled by ``rate``, reading
+the raw messages from the bag again as it goes (memory does not grow with the bag's length):
 
 =====================  ========================  ================================================
 topic                  type                      content
@@ -48,7 +49,6 @@ bag's length plus 1 s (rounded up to whole grid intervals), so that stamps and /
 increasing and the samples stay on the grid (the 1 s is a gap no transition bridges). Without ``loop`` the node exits with status 0 after the last message (having waited at
 most 2 s for acknowledgements). A bad bag or parameter is one error line and exit status 2.
 """
-import copy
 import importlib
 import math
 import sys
@@ -180,8 +180,8 @@ class PlayerNode(Node):
         self._stamp_shift = shift
         self._build_events(path, log, p)
         self.get_logger().info(
-            f'{path}: {self.result.summary()}; replaying {len(self.events)} events '
-            f'({self.n_samples} estimated samples) at rate {p["rate"]:g}'
+            f'{path}: {self.result.summary()}; replaying {self.n_samples} estimated samples'
+            f'{f" and up to {self.n_raw} raw messages" if p["republish_raw"] else ""} at rate {p["rate"]:g}'
             f'{" (as fast as the consumer keeps up)" if p["rate"] == 0 else ""}'
             f'{", looping" if p["loop"] else ""} (loaded in {time.monotonic() - t_load:.2f} s)')
 
@@ -198,7 +198,6 @@ class PlayerNode(Node):
         self.finished = Future()
         self.published_samples = 0
         self._pass = 0
-        self._i = 0
         self._last_clock = -1
         self._next_log_ns = None
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -216,44 +215,83 @@ class PlayerNode(Node):
     # -- the timeline ---------------------------------------------------------------------------
 
     def _build_events(self, path, log, p):
-        """Time-ordered (t_ns, kind, payload): kind 0 a raw message, 1 an estimated sample."""
+        """The pass's timeline: raw messages streamed from the bag (never all in memory) merged with
+        the estimated samples (arrays); ``self._next`` is the next event (t_ns, kind, payload), kind 0
+        a raw message, 1 a sample."""
         s = self.settings
         res = self.result
-        keep_fix = set(int(t) for t in res.gps_keep_ns)
-        dec = SensorDecoder(s)
-        events = []
-        self.raw_types = {}
+        self._path = path
+        self._keep_fix = set(int(t) for t in res.gps_keep_ns)
         with open_bag(path) as bag:
             types = check_topics(bag, s)
-            self.raw_types = {s.gps_topic: types['gps'], s.imu_topic: types['imu'], s.rudder_topic: types['rudder']}
-            classes = {t: _msg_class(m) for t, m in self.raw_types.items()}
+        self.raw_types = {s.gps_topic: types['gps'], s.imu_topic: types['imu'], s.rudder_topic: types['rudder']}
+        self._classes = {t: _msg_class(m) for t, m in self.raw_types.items()}
+        self._republish = bool(p['republish_raw'])
+        self._start_ns = int(log.start_ns) + int(round(p['start_offset_s'] * NS))
+        self._g0 = int(np.searchsorted(res.grid_ns, self._start_ns, side='left'))
+        self.n_samples = len(res.grid_ns) - self._g0
+        if self.n_samples <= 0:
+            tr = res.traj
+            raise ShipIdentError(f'{path}: nothing to replay after start_offset_s = {p["start_offset_s"]:g} s '
+                                 f'(the estimate covers {tr.t[0]:.1f}-{tr.t[-1]:.1f} s of the bag)')
+        self.n_raw = sum(log.counts.get(k, 0) for k in ('gps', 'imu', 'rudder'))
+        # a pass is shifted by the bag's length + 1 s, rounded up to whole grid intervals
+        dt_ns = int(round(NS / s.rate_hz))
+        last = max(int(log.end_ns), int(res.grid_ns[-1]))
+        span = last - self._start_ns + _LOOP_GAP_NS
+        self.period_ns = -(-span // dt_ns) * dt_ns
+        self._raw_gen = None
+        self._rewind()
+
+    def _raw_messages(self):
+        """Accepted raw messages at or after the start, in log-time order, decoded exactly as
+        read_sensors did (a fresh decoder per pass; messages before the start are decoded too)."""
+        s = self.settings
+        dec = SensorDecoder(s)
+        rtype = self.raw_types[s.rudder_topic]
+        with open_bag(self._path) as bag:
             for m in bag.iter_messages([s.gps_topic, s.imu_topic, s.rudder_topic]):
                 if m.topic == s.gps_topic:
                     ok = dec.gps(m.msg, m.log_ns)
-                    ok = ok is not None and int(ok[0]) in keep_fix
+                    ok = ok is not None and int(ok[0]) in self._keep_fix
                 elif m.topic == s.imu_topic:
                     ok = dec.imu(m.msg, m.log_ns) is not None
                 else:
-                    ok = dec.rudder(types['rudder'], m.msg, m.log_ns) is not None
-                if ok and p['republish_raw']:
-                    events.append((int(m.log_ns), 0, (m.topic, to_ros(m.msg, classes[m.topic]))))
-        tr = res.traj
-        for k in range(len(tr)):
-            events.append((int(res.grid_ns[k]), 1, (tr.u[k], tr.v[k], tr.r[k], tr.psi[k], tr.x[k], tr.y[k],
-                                                    tr.delta[k])))
-        events.sort(key=lambda e: (e[0], e[1]))
-        start = (events[0][0] if events else 0) + int(round(p['start_offset_s'] * NS))
-        events = [e for e in events if e[0] >= start]
-        if not any(e[1] == 1 for e in events):
-            raise ShipIdentError(f'{path}: nothing to replay after start_offset_s = {p["start_offset_s"]:g} s '
-                                 f'(the estimate covers {tr.t[0]:.1f}-{tr.t[-1]:.1f} s of the bag)')
-        self.events = events
-        self.n_samples = sum(1 for e in events if e[1] == 1)
-        self.t_first = events[0][0]
-        # a pass is shifted by the bag's length + 1 s, rounded up to whole grid intervals
-        dt_ns = int(round(NS / self.settings.rate_hz))
-        span = events[-1][0] - events[0][0] + _LOOP_GAP_NS
-        self.period_ns = -(-span // dt_ns) * dt_ns
+                    ok = dec.rudder(rtype, m.msg, m.log_ns) is not None
+                if ok and m.log_ns >= self._start_ns:
+                    yield int(m.log_ns), (m.topic, m.msg)
+
+    def _rewind(self):
+        if self._raw_gen is not None:
+            self._raw_gen.close()
+        self._raw_gen = self._raw_messages() if self._republish else None
+        self._raw_next = next(self._raw_gen, None) if self._raw_gen is not None else None
+        self._g = self._g0
+        self._pick()
+
+    def _pick(self):
+        """Set ``self._next`` to the earlier of the next raw message and the next sample (raw first on ties)."""
+        res = self.result
+        g = (int(res.grid_ns[self._g]), 1, self._g) if self._g < len(res.grid_ns) else None
+        r = (self._raw_next[0], 0, self._raw_next[1]) if self._raw_next is not None else None
+        if r is not None and (g is None or r[0] <= g[0]):
+            self._next = r
+        else:
+            self._next = g
+
+    def _pop(self):
+        ev = self._next
+        if ev[1] == 0:
+            self._raw_next = next(self._raw_gen, None)
+        else:
+            self._g += 1
+        self._pick()
+        return ev
+
+    def close(self):
+        if getattr(self, '_raw_gen', None) is not None:
+            self._raw_gen.close()
+            self._raw_gen = None
 
     # -- start and pacing -----------------------------------------------------------------------
 
@@ -275,12 +313,12 @@ class PlayerNode(Node):
         self._publish_due()
 
     def _anchor(self, now):
-        """The event at (pass, index) now is due at wall time ``now``."""
+        """The next event is due at wall time ``now``."""
         self._wall0 = now
-        self._t0 = self._event_time(self._i)
+        self._t0 = self._event_time()
 
-    def _event_time(self, i):
-        return self.events[min(i, len(self.events) - 1)][0] + self._pass * self.period_ns
+    def _event_time(self):
+        return self._next[0] + self._pass * self.period_ns
 
     def _make_timer(self):
         if self._timer is not None:
@@ -305,7 +343,7 @@ class PlayerNode(Node):
             horizon = None
         else:
             horizon = self._t0 + int((now - self._wall0) * rate * NS)
-            if horizon - self._event_time(self._i) > _MAX_LAG_S * rate * NS:
+            if horizon - self._event_time() > _MAX_LAG_S * rate * NS:
                 if not self._lag_warned:
                     self.get_logger().warning(f'cannot keep rate {rate:g} on this machine; continuing from now')
                     self._lag_warned = True
@@ -314,32 +352,30 @@ class PlayerNode(Node):
             budget = None
         sent = 0
         while not self.finished.done():
-            t = self._event_time(self._i)
+            t = self._event_time()
             if horizon is not None and t > horizon:
                 break
-            kind = self.events[self._i][1]
+            kind = self._next[1]
             if budget is not None and kind == 1:
                 if sent >= budget:
                     break
                 if self._since_ack >= _FAST_ACK_EVERY:
                     self._wait_acks(1.0)
                     self._since_ack = 0
-            self._publish_event(t, self.events[self._i])
+            self._publish_event(t, self._pop())
             if kind == 1:
                 sent += 1
                 self._since_ack += 1
-            self._advance()
+            if self._next is None:
+                self._end_of_pass()
 
-    def _advance(self):
-        self._i += 1
-        if self._i < len(self.events):
-            return
+    def _end_of_pass(self):
         if self.params['loop']:
             self._pass += 1
-            self._i = 0
+            self._rewind()
             self.get_logger().info(f'loop: pass {self._pass + 1}')
             return
-        self._i = len(self.events) - 1
+        self._next = (0, 1, None)      # keeps _event_time() defined; nothing more is published
         self.destroy_timer(self._timer)
         self._timer = None
         self.get_logger().info(f'published {self.published_samples} estimated samples in '
@@ -354,19 +390,22 @@ class PlayerNode(Node):
             self.pub_clock.publish(ClockMsg(clock=_time(stamp_ns)))
             self._last_clock = stamp_ns
         if ev[1] == 0:
-            topic, msg = ev[2]
+            topic, raw = ev[2]
             pub = self.pub_raw.get(topic)
             if pub is None:
                 return
+            msg = to_ros(raw, self._classes[topic])
             if hasattr(msg, 'header'):
                 shift = self._stamp_shift + self._pass * self.period_ns
                 if shift:
                     orig = msg.header.stamp.sec * NS + msg.header.stamp.nanosec
-                    msg = copy.deepcopy(msg)
                     msg.header.stamp = _time(orig + shift)
             pub.publish(msg)
             return
-        u, v, r, psi, x, y, delta = ev[2]
+        k = ev[2]
+        tr = self.result.traj
+        u, v, r, psi, x, y, delta = (float(tr.u[k]), float(tr.v[k]), float(tr.r[k]), float(tr.psi[k]),
+                                     float(tr.x[k]), float(tr.y[k]), float(tr.delta[k]))
         stamp = _time(stamp_ns)
         vx, vy, wz = cv.body_frd_to_flu(u, v, r)
         state = TwistStamped()
@@ -417,6 +456,7 @@ def main(args=None):
             rc = 2
         finally:
             if node is not None:
+                node.close()
                 node.destroy_node()
             if rclpy.ok():
                 rclpy.shutdown()
