@@ -20,7 +20,6 @@ paper's is in hours on an i7-12700F), P-time the median of 1000 single-state pre
 from __future__ import annotations
 
 import dataclasses
-import glob
 import inspect
 import json
 import math

@@ -33,7 +33,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from typing import Callable, Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 

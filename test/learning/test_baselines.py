@@ -143,7 +143,6 @@ def test_poly3_beats_persistence_on_toy_ship():
 def test_state_round_trip_least_squares(name):
     traj = toy_zigzag(500)
     S, Sn = transitions([traj])
-    m = bl.make_method(name) if hasattr(bl, 'make_method') else None
     from ship_ident.learning.base import METHODS
     m = METHODS[name]()
     m.fit(S, Sn)
