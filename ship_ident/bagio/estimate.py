@@ -32,7 +32,8 @@ Conventions (REP 103/145 in the bag, Fossen NED/FRD in the core, see ship_ident.
   the start and then lags the truth by some 0.2-0.6 s on v (benchmarks/bags.py measures it).
   The antenna's and the IMU's lever arms are neglected (both assumed at the body origin).
 * **Gyro bias**: offline, the mean gyro bias over the bag is (integral of r - change of heading) /
-  duration, removed from r (``estimate_gyro_bias``; bags of 30 s or more; not in causal mode).
+  duration, removed from r (``estimate_gyro_bias``; bags of 30 s or more). Causal: the same
+  estimate from the data up to each IMU sample, applied once 30 s have passed.
 * **Rudder**: ``rudder_mode='hold'`` (default) takes the last reading at or before the grid time
   (what a causal consumer sees, and the indicator is read faster than the grid); ``'interp'``
   interpolates linearly between the readings around it (offline only).
@@ -92,39 +93,57 @@ class ExtractResult:
         return '\n'.join(lines)
 
 
-def project(log: SensorLog):
-    """NED positions (m) of the accepted fixes about the first one; the origin."""
+def project(log: SensorLog, i0: int = 0):
+    """NED positions (m) of the fixes about fix ``i0``; the origin (lat, lon, alt)."""
     import pymap3d
-    lat0, lon0, alt0 = float(log.gps_lat[0]), float(log.gps_lon[0]), float(log.gps_alt[0])
+    lat0, lon0, alt0 = float(log.gps_lat[i0]), float(log.gps_lon[i0]), float(log.gps_alt[i0])
     n, e, _ = pymap3d.geodetic2ned(log.gps_lat, log.gps_lon, log.gps_alt, lat0, lon0, alt0)
     return np.asarray(n, float), np.asarray(e, float), (lat0, lon0, alt0)
 
 
 def reject_jumps(t_ns, n, e, s: ExtractSettings, rejected: Counter) -> np.ndarray:
-    """Boolean mask of the fixes kept (impossible jumps out)."""
+    """Boolean mask of the fixes kept (impossible jumps out).
+
+    Each fix is tested against the last accepted one. Rejected fixes that are consistent among
+    themselves form a run; a run of JUMP_REACQUIRE fixes means the track really is there: it is
+    accepted (re-acquired), and if the accepted stretch before it was shorter than the run (an
+    outlier at the start, say), that stretch is rejected instead.
+    """
     keep = np.ones(t_ns.size, dtype=bool)
+
+    def ok(i, j):
+        dt = abs(t_ns[j] - t_ns[i]) / NS
+        return math.hypot(n[j] - n[i], e[j] - e[i]) <= s.max_speed_mps * dt + s.jump_tolerance_m
+
     last = 0
+    seg = [0]        # the accepted stretch since the start or the last re-acquisition
     run = []
+    n_jump = n_reacq = 0
     for k in range(1, t_ns.size):
-        dt = (t_ns[k] - t_ns[last]) / NS
-        dist = math.hypot(n[k] - n[last], e[k] - e[last])
-        if dist <= s.max_speed_mps * dt + s.jump_tolerance_m:
+        if ok(last, k):
             last = k
+            seg.append(k)
             run = []
             continue
         keep[k] = False
-        run.append(k)
-        rejected['gps: impossible jump'] += 1
+        n_jump += 1
+        run = run + [k] if run and ok(run[-1], k) else [k]
         if len(run) >= JUMP_REACQUIRE:
-            # the track really moved: everything before the run was the odd part; re-acquire here
             for j in run:
                 keep[j] = True
-            rejected['gps: impossible jump'] -= len(run)
-            rejected['gps: re-acquired after a jump'] += 1
+            n_jump -= len(run)
+            n_reacq += 1
+            if len(seg) < len(run):
+                for j in seg:
+                    keep[j] = False
+                n_jump += len(seg)
             last = run[-1]
+            seg = list(run)
             run = []
-    if rejected.get('gps: impossible jump', 1) == 0:
-        del rejected['gps: impossible jump']
+    if n_jump:
+        rejected['gps: impossible jump'] += n_jump
+    if n_reacq:
+        rejected['gps: re-acquired after a jump'] += n_reacq
     return keep
 
 
@@ -221,6 +240,8 @@ def estimate(log: SensorLog, causal: bool = False) -> ExtractResult:
     dropped: Counter = Counter()
     n, e, origin = project(log)
     keep = reject_jumps(log.gps_t, n, e, s, rejected)
+    if not keep[0]:          # the origin is the first good fix
+        n, e, origin = project(log, int(np.argmax(keep)))
     gt, gn, ge = log.gps_t[keep], n[keep], e[keep]
     if gt.size < 2:
         raise BagReadError(f'{log.path}: fewer than 2 GPS fixes left on {s.gps_topic!r} after rejecting jumps')
@@ -241,6 +262,18 @@ def estimate(log: SensorLog, causal: bool = False) -> ExtractResult:
         d_t = (float(np.mean(it[-w:])) - float(np.mean(it[:w]))) / NS
         gyro_bias = (integral * d_t / span - d_psi) / d_t
         r_i = r_i - gyro_bias
+    elif s.estimate_gyro_bias and causal and span >= MIN_BIAS_SPAN_S:
+        # the same estimate from the data so far, once 30 s have passed (0 before): causal
+        dt_i = np.diff(it) / NS
+        integral = np.concatenate([[0.0], np.cumsum(0.5 * (r_i[1:] + r_i[:-1]) * dt_i)])
+        psi_bar = _window_mean(it, psi_i, it, NS, 1)                 # trailing 1 s means
+        w = max(1, int(np.searchsorted(it, it[0] + NS)))
+        elapsed = (it - it[0]) / NS
+        d_t = elapsed - 0.5 * (it[w - 1] - it[0]) / NS
+        b = np.where(elapsed >= MIN_BIAS_SPAN_S,
+                     (integral - (psi_bar - np.mean(psi_i[:w]))) / np.maximum(d_t, 1e-9), 0.0)
+        gyro_bias = float(b[-1])
+        r_i = r_i - b
 
     dt_ns = int(round(NS / s.rate_hz))
     t0 = max(gt[0], it[0], log.rudder_t[0])

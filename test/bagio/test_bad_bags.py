@@ -165,3 +165,24 @@ def test_directory_without_metadata_and_unknown_files(tmp_path, usv_messages):
     (tmp_path / 'x.txt').write_text('hello')
     with pytest.raises(BagReadError, match='unknown bag format'):
         read_sensors(tmp_path / 'x.txt')
+
+
+def test_an_outlier_first_fix_and_a_real_relocation(tmp_path, usv_truth_hi, usv_messages):
+    """An outlier as the very first fix is rejected (the origin is the first good fix); a lasting
+    offset of the whole track (a receiver that re-converged elsewhere) is re-acquired, counted."""
+    msgs = _copy(usv_messages)
+    gps = [m for m in msgs if m.topic == '/gps/fix']
+    gps[0].values['latitude'] += 0.05                   # 5.5 km off, once
+    res = extract(write_messages(tmp_path / 'first', msgs))
+    assert res.rejected['gps: impossible jump'] >= 1
+    assert res.origin[0] == pytest.approx(gps[1].values['latitude'], abs=1e-12)
+    err = errors_vs_truth(res.traj, usv_truth_hi)
+    assert err['u'] < 0.05 and err['v'] < 0.05
+    # scattered single outliers never re-acquire
+    msgs = _copy(usv_messages)
+    gps = [m for m in msgs if m.topic == '/gps/fix']
+    rng = np.random.default_rng(3)
+    for k in range(50, 80):
+        gps[k].values['latitude'] += float(rng.uniform(0.01, 0.05)) * (1 if k % 2 else -1)
+    res = extract(write_messages(tmp_path / 'scatter', msgs))
+    assert res.rejected['gps: impossible jump'] == 30 and not res.rejected['gps: re-acquired after a jump']
