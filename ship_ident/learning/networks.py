@@ -130,6 +130,8 @@ class NumpyActor:
             np.maximum(h, 0.0, out=h)
         z = h @ self.W[n] + self.b[n]
         if self.head == 'sigmoid_tanh':
-            z[..., :1] = 1.0 / (1.0 + np.exp(-z[..., :1]))
-            z[..., 1:] = np.tanh(z[..., 1:])
+            # one tanh call: sigmoid(x) = (1 + tanh(x / 2)) / 2
+            z[..., 0] *= 0.5
+            np.tanh(z, out=z)
+            z[..., 0] = 0.5 * (1.0 + z[..., 0])
         return z

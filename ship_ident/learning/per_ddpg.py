@@ -115,10 +115,10 @@ OURS = dataclasses.replace(
     interaction='replay_all',
     fresh_actions=True,                  # finding 4
     exploration='gaussian',              # fresh i.i.d. actions per sampled state (no trajectory to correlate over)
-    noise_sigma=0.5,                     # in sigma_delta units; see docs/learner.md
-    noise_final_fraction=0.1,
+    noise_sigma=1.0,                     # in sigma_delta units (the target code has unit RMS); docs/learner.md
+    noise_final_fraction=0.1,            # linear decay of the exploration std over the budget
     lr_actor=1e-3,                       # finding 4: actor lr 1e-3
-    lr_critic=1e-3,
+    lr_critic=3e-3,                      # measured: 3e-3 beats 1e-3 at 10k steps (docs/learner.md)
     lr_schedule='cosine',                # finding 3
     lr_final_fraction=0.0,
     predict_with='target',               # finding 7; measured in docs/learner.md
@@ -464,16 +464,18 @@ class PerDdpg(Method):
             acc = {'loss': [], 'reward': []}
             state = {'last_log': -1e9, 'episode': 0, 'episode_reward': None}
 
+            step0 = self.steps   # a second fit() continues the networks with a fresh schedule
+
             def fraction():
                 f = 0.0
                 if budget_s is not None:
                     f = max(f, (time.perf_counter() - t0) / budget_s)
                 if n_steps is not None:
-                    f = max(f, self.steps / int(n_steps))
+                    f = max(f, (self.steps - step0) / int(n_steps))
                 return min(f, 1.0)
 
             def done():
-                if n_steps is not None and self.steps >= int(n_steps):
+                if n_steps is not None and self.steps - step0 >= int(n_steps):
                     return True
                 return budget_s is not None and time.perf_counter() - t0 >= budget_s
 
