@@ -241,3 +241,33 @@ def test_player_identifier_chain_learns(ros_executable, colcon_install, tmp_path
           f'rls skill {d.get("rls.skill")}')
     for e in errs:
         assert 'Traceback' not in e, e
+
+
+@pytest.mark.parametrize('storage,name', [('mcap', 'b2'), ('ros1', 'b.bag'), ('mcap-file', 'b.mcap')])
+def test_raw_messages_convert_to_rclpy(tmp_path, storage, name):
+    """What the player republishes: each container's messages (ROS 1 headers with seq included) as
+    rclpy messages with equal fields (no DDS needed)."""
+    from ship_ident.bagio.read import open_bag
+    from ship_ident.bagio.sensors import SensorConfig, simulate_sensors
+    from ship_ident.bagio.write import sensor_messages
+    from ship_ident.maneuvers import simulate
+    from ship_ident.ros.player_node import _msg_class, to_ros
+    msgs = sensor_messages(simulate_sensors(simulate('usv', 'zigzag', 15.0, rate_hz=50.0, duration_s=2.0),
+                                            SensorConfig(), seed=1), rudder_type='jointstate')
+    bag = write_messages(tmp_path / name, msgs, storage=storage)
+    seen = set()
+    with open_bag(bag) as b:
+        for m in b.iter_messages(list(b.topics())):
+            ros = to_ros(m.msg, _msg_class(m.msgtype))
+            seen.add(type(ros).__name__)
+            assert ros.header.stamp.sec == m.msg.header.stamp.sec
+            assert ros.header.stamp.nanosec == m.msg.header.stamp.nanosec
+            if m.msgtype.endswith('NavSatFix'):
+                assert ros.latitude == m.msg.latitude and ros.status.status == m.msg.status.status
+                assert list(ros.position_covariance) == list(m.msg.position_covariance)
+            elif m.msgtype.endswith('Imu'):
+                assert ros.orientation.z == m.msg.orientation.z and ros.angular_velocity.z == m.msg.angular_velocity.z
+                assert list(ros.linear_acceleration_covariance) == list(m.msg.linear_acceleration_covariance)
+            else:
+                assert list(ros.name) == ['rudder'] and list(ros.position) == list(m.msg.position)
+    assert seen == {'NavSatFix', 'Imu', 'JointState'}
