@@ -502,7 +502,13 @@ def main(args=None):
     rc = 0
     node = None
     try:
-        rclpy.init(args=args)
+        try:
+            rclpy.init(args=args)
+        except Exception as exc:      # bad --ros-args and the like: one line, not a traceback
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+            return 2
         try:
             node = IdentifierNode()
             rclpy.spin(node)

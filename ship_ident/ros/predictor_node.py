@@ -1,10 +1,323 @@
-"""The ``predictor`` node: not implemented yet."""
+"""The ``predictor`` node: serves a trained model to controllers on ``ship/prediction``.
+
+``ros2 run ship_ident predictor --ros-args -p model_path:=/path/to/model [-p horizon:=100]``
+
+It loads the model directory named by ``model_path`` (:mod:`ship_ident.model_io`: safetensors
+weights, never a pickle; shapes, versions and integrity checked) — a missing, corrupt or mismatched
+model is one error line on stderr and exit status 2 — and then, for every accepted state, publishes
+the model's one-step prediction exactly as the ``identifier`` does:
+
+=======================  =============================  ==============================================
+topic                    type                           content
+=======================  =============================  ==============================================
+``ship/state`` (in)      geometry_msgs/TwistStamped     body twist FLU, header.stamp = sample time
+``ship/rudder`` (in)     std_msgs/Float64               rudder angle (rad), held; paired by publication
+                                                        time (see :mod:`ship_ident.online`)
+``ship/odom`` (in)       nav_msgs/Odometry              pose (ENU) for the predicted path
+``ship/prediction``      geometry_msgs/TwistStamped     predicted next [u, v, r] (FLU), stamped
+                                                        state stamp + dt, frame_id of the state
+``ship/predicted_path``  nav_msgs/Path                  with ``horizon`` H > 0: the next H poses
+                                                        (free run, rudder held), frame of the odom
+``/diagnostics``         diagnostic_msgs/DiagnosticArray 1 Hz: model, counts, rejections by reason,
+                                                        latency p50/p99 (arrival -> publication)
+=======================  =============================  ==============================================
+
+Predicted path (``horizon`` H): a free run from the current state, the last rudder held — the model
+predicts [u, v, r] step after step from its own predictions — and positions and heading by Eq. 2 of
+Zhu et al. (2023): x(k+1) = x(k) + (u_k cos psi_k - v_k sin psi_k) dt, y(k+1) = y(k) + (u_k sin psi_k
++ v_k cos psi_k) dt, psi(k+1) = psi(k) + r_k dt (NED, Fossen), started from the latest odom pose (moved
+to the state's stamp with the measured velocities when the odom is older, by at most 5 dt), then
+converted to REP 103 (ENU position, yaw = pi/2 - psi). Pose k is stamped state stamp + k dt. Without a
+recent odom the path is not published (counted ``no_odom``).
+
+Sequence models (``context_length`` > 1, the LSTM) get the window of the last states of the current
+run of consecutive samples, padded with its first state as ``ship-ident evaluate`` does.
+"""
+from __future__ import annotations
+
+import math
 import sys
+import time
+from collections import deque
+
+import numpy as np
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from builtin_interfaces.msg import Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped, TwistStamped
+from nav_msgs.msg import Odometry, Path
+from std_msgs.msg import Float64
+
+from ship_ident.errors import ShipIdentError
+from ship_ident.online import TransitionFormer
+from ship_ident.ros import conversions as cv
+from ship_ident.ros import params
+
+NODE_NAME = 'predictor'
+
+
+class PredictorError(ShipIdentError):
+    """The predictor cannot start (no model_path, a model it cannot load)."""
+
+
+PARAMETERS = (
+    params.ParamSpec('model_path', '', 'model directory to serve (ship-ident train --out, or the identifier\'s '
+                     'model_path); required', read_only=True),
+    params.ParamSpec('dt', 0.0, 'sample interval (s) of the prediction stamps and the path; 0 = the model\'s '
+                     '(an explicit value must agree with it within 1 %)', range=(0.0, 60.0), read_only=True),
+    params.ParamSpec('horizon', 0, 'steps of the predicted path on ship/predicted_path; 0 = no path',
+                     range=(0, 10_000)),
+    params.ParamSpec('rudder_timeout', 0.0, 'a rudder older than this (s, on the state stamps\' clock) is '
+                     'counted stale (it is still held); 0 = 2.5 dt', range=(0.0, 3600.0), read_only=True),
+    params.ParamSpec('qos_depth', 100, 'keep-last depth of the (best-effort) input subscriptions',
+                     range=(1, 100_000), read_only=True),
+)
+
+_LATENCY_KEEP = 5000
+
+
+def _stamp(t: float) -> Time:
+    sec, nanosec = cv.sec_to_stamp_fields(max(0.0, t))
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def load_served_model(path: str, dt: float = 0.0):
+    """(method, metadata, dt) of the model to serve; PredictorError with one clear line otherwise."""
+    from ship_ident.model_io import ModelIOError, load_model
+    if not path:
+        raise PredictorError('model_path is not set: give the model directory to serve '
+                             '(-p model_path:=DIR, from ship-ident train --out)')
+    try:
+        method, meta = load_model(path, expect_dt=dt or None)
+    except ModelIOError as exc:
+        raise PredictorError(str(exc)) from None
+    model_dt = meta.get('dt')
+    if not dt:
+        if not isinstance(model_dt, (int, float)) or not model_dt > 0:
+            raise PredictorError(f'{path}: the model does not record its sample interval dt; set the dt parameter')
+        dt = float(model_dt)
+    if not getattr(method, 'ready', True):
+        raise PredictorError(f'{path}: the {meta.get("method")} model is not trained (it cannot predict yet)')
+    return method, meta, float(dt)
+
+
+def free_run_path(method, s0: np.ndarray, pose0, dt: float, horizon: int):
+    """Free run of ``horizon`` steps from state ``s0`` [u, v, r, delta] (rudder held) and NED pose
+    ``pose0`` (x, y, psi); positions by Eq. 2. Returns (H, 6) rows [u, v, r, x, y, psi] of steps 1..H."""
+    s = np.asarray(s0, dtype=float).copy()
+    x, y, psi = pose0
+    out = np.empty((horizon, 6))
+    for k in range(horizon):
+        u, v, r = s[0], s[1], s[2]
+        x, y, psi = (x + (u * math.cos(psi) - v * math.sin(psi)) * dt,
+                     y + (u * math.sin(psi) + v * math.cos(psi)) * dt,
+                     psi + r * dt)
+        nxt = np.asarray(method.predict(s), dtype=float).reshape(3)
+        s[:3] = nxt
+        out[k] = (nxt[0], nxt[1], nxt[2], x, y, psi)
+    return out
+
+
+class PredictorNode(Node):
+    """ship/state + ship/rudder (+ ship/odom) -> ship/prediction (+ ship/predicted_path)."""
+
+    def __init__(self):
+        super().__init__(NODE_NAME)
+        self.params = params.declare(self, PARAMETERS)
+        p = self.params.values()
+        self.method, self.meta, self.dt = load_served_model(p['model_path'], p['dt'])
+        self.model_path = p['model_path']
+        self.context_length = int(getattr(self.method, 'context_length', 1) or 1)
+        self.former = TransitionFormer(dt=self.dt, rudder_timeout=p['rudder_timeout'])
+        self._window = deque(maxlen=self.context_length)
+        self._window_t = None
+        qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p['qos_depth'],
+                            reliability=ReliabilityPolicy.BEST_EFFORT)
+        qos_out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_pred = self.create_publisher(TwistStamped, 'ship/prediction', qos_out)
+        self.pub_path = self.create_publisher(Path, 'ship/predicted_path', 10)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_subscription(TwistStamped, 'ship/state', self._on_state, qos_in)
+        self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in)
+        self.sub_odom = self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in)
+        self._odom = deque(maxlen=64)          # (stamp s, x N, y E, psi, frame_id)
+        self._latency = deque(maxlen=_LATENCY_KEEP)
+        self.n_published = 0
+        self.n_paths = 0
+        self.counts = {'no_odom': 0, 'predict_error': 0, 'odom_nonfinite': 0}
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
+        self.get_logger().info(f'serving {self.meta.get("method")} from {self.model_path} (dt {self.dt:g} s'
+                               + (f', horizon {p["horizon"]}' if p['horizon'] else '') + ')')
+
+    # -- inputs ------------------------------------------------------------------------------
+    def _on_rudder(self, msg: Float64, info):
+        self.former.on_rudder(cv.rudder_from_ros(msg.data), info.get('source_timestamp') or None)
+
+    def _on_odom(self, msg: Odometry, info=None):
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        vals = (p.x, p.y, q.x, q.y, q.z, q.w)
+        if not all(math.isfinite(v) for v in vals):
+            self.counts['odom_nonfinite'] += 1
+            return
+        x, y = cv.enu_to_ned(p.x, p.y)
+        psi = cv.yaw_to_heading(cv.quaternion_to_yaw(q.x, q.y, q.z, q.w))
+        self._odom.append((cv.stamp_to_sec(msg.header.stamp), x, y, psi, msg.header.frame_id or 'odom'))
+
+    def _drain(self, sub, handler, limit=1000):
+        for _ in range(limit):
+            try:
+                with sub.handle:
+                    got = sub.handle.take_message(sub.msg_type, sub.raw)
+            except Exception:
+                return
+            if got is None:
+                return
+            handler(*got)
+
+    def _model_input(self, t: float, s: np.ndarray) -> np.ndarray:
+        if self.context_length == 1:
+            return s
+        if self._window_t is None or not (0 < t - self._window_t <= 1.5 * self.dt):
+            self._window.clear()
+        self._window.append(s)
+        self._window_t = t
+        w = list(self._window)
+        w = [w[0]] * (self.context_length - len(w)) + w
+        return np.asarray(w)
+
+    def _on_state(self, msg: TwistStamped, info):
+        self._drain(self.sub_rudder, self._on_rudder)
+        t = cv.stamp_to_sec(msg.header.stamp)
+        tw = msg.twist
+        u, v, r = cv.body_flu_to_frd(tw.linear.x, tw.linear.y, tw.angular.z)
+        ev = self.former.on_state(t, u, v, r, info.get('source_timestamp') or None)
+        if not ev.predict:
+            return
+        try:
+            pred = np.asarray(self.method.predict(self._model_input(t, ev.s)), dtype=float).reshape(3)
+        except (ShipIdentError, ValueError) as exc:
+            self.counts['predict_error'] += 1
+            self.get_logger().error(f'prediction failed: {exc}', throttle_duration_sec=10.0)
+            return
+        if not np.all(np.isfinite(pred)):
+            self.counts['predict_error'] += 1
+            return
+        out = TwistStamped()
+        out.header.stamp = _stamp(t + self.dt)
+        out.header.frame_id = msg.header.frame_id or 'base_link'
+        out.twist.linear.x, out.twist.linear.y, out.twist.angular.z = cv.body_frd_to_flu(*pred)
+        self.pub_pred.publish(out)
+        self.n_published += 1
+        recv = info.get('received_timestamp')
+        if recv:
+            self._latency.append(time.time_ns() - recv)
+        h = self.params['horizon']
+        if h > 0 and self.context_length == 1:
+            self._publish_path(t, ev.s, h)
+
+    def _publish_path(self, t: float, s: np.ndarray, horizon: int):
+        self._drain(self.sub_odom, self._on_odom)
+        pose = None
+        for o in reversed(self._odom):
+            if o[0] <= t + 1e-6:
+                if t - o[0] <= 5 * self.dt:
+                    pose = o
+                break
+        if pose is None:
+            self.counts['no_odom'] += 1
+            return
+        to, x, y, psi, frame = pose
+        lag = t - to
+        if lag > 0:   # move the pose to the state's stamp with the measured velocities (Eq. 2)
+            x, y, psi = (x + (s[0] * math.cos(psi) - s[1] * math.sin(psi)) * lag,
+                         y + (s[0] * math.sin(psi) + s[1] * math.cos(psi)) * lag, psi + s[2] * lag)
+        try:
+            rows = free_run_path(self.method, s, (x, y, psi), self.dt, horizon)
+        except (ShipIdentError, ValueError):
+            self.counts['predict_error'] += 1
+            return
+        path = Path()
+        path.header.stamp = _stamp(t)
+        path.header.frame_id = frame
+        poses = []
+        for k, row in enumerate(rows, start=1):
+            ps = PoseStamped()
+            ps.header.stamp = _stamp(t + k * self.dt)
+            ps.header.frame_id = frame
+            ps.pose.position.x, ps.pose.position.y = cv.ned_to_enu(row[3], row[4])
+            q = ps.pose.orientation
+            q.x, q.y, q.z, q.w = cv.yaw_to_quaternion(cv.heading_to_yaw(row[5]))
+            poses.append(ps)
+        path.poses = poses
+        self.pub_path.publish(path)
+        self.n_paths += 1
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def _publish_diagnostics(self):
+        kv = []
+
+        def add(k, v):
+            kv.append(KeyValue(key=k, value=f'{v:.6g}' if isinstance(v, float) else str(v)))
+
+        add('model_path', self.model_path)
+        add('method', self.meta.get('method'))
+        add('dt', self.dt)
+        add('states', self.former.n_states)
+        add('rudders', self.former.n_rudders)
+        add('published', self.n_published)
+        add('paths', self.n_paths)
+        for reason, n in sorted({**self.former.counts, **self.counts}.items()):
+            add(f'rejected.{reason}', n)
+        if self._latency:
+            a = np.asarray(self._latency, dtype=float) * 1e-6
+            add('latency_p50_ms', float(np.percentile(a, 50)))
+            add('latency_p99_ms', float(np.percentile(a, 99)))
+            add('latency_max_ms', float(a.max()))
+            add('latency_n', int(a.size))
+        level = DiagnosticStatus.OK if self.n_published or not self.former.n_states else DiagnosticStatus.WARN
+        st = DiagnosticStatus(level=level, name=f'{self.get_name()}: prediction', hardware_id='ship',
+                              message=f'serving {self.meta.get("method")}', values=kv)
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self.pub_diag.publish(arr)
 
 
 def main(args=None):
-    print('ship_ident predictor: not implemented yet', file=sys.stderr)
-    return 3
+    rc = 0
+    node = None
+    try:
+        try:
+            rclpy.init(args=args)
+        except Exception as exc:      # bad --ros-args and the like: one line, not a traceback
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+            return 2
+        try:
+            node = PredictorNode()
+            rclpy.spin(node)
+        except ShipIdentError as exc:
+            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+            rc = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        if rclpy.ok():
+            rclpy.shutdown()
+    return rc
 
 
 if __name__ == '__main__':

@@ -1,0 +1,11 @@
+# Parameters of the `predictor` node: its declared defaults, repeated here (model_path is required).
+#   ros2 run ship_ident predictor --ros-args --params-file $(ros2 pkg prefix ship_ident)/share/ship_ident/config/predictor.yaml -p model_path:=DIR
+# Topics (relative, remappable): ship/state, ship/rudder, ship/odom in; ship/prediction, ship/predicted_path,
+# /diagnostics out. See ship_ident/ros/predictor_node.py.
+predictor:
+  ros__parameters:
+    model_path: ''           # model directory to serve (ship-ident train --out, or the identifier's model_path)
+    dt: 0.0                  # prediction interval (s); 0 = the model's
+    horizon: 0               # steps of ship/predicted_path (free run, rudder held, Eq. 2); 0 = no path
+    rudder_timeout: 0.0      # a rudder older than this (s) is counted stale; 0 = 2.5 dt
+    qos_depth: 100           # keep-last depth of the best-effort input subscriptions
