@@ -21,11 +21,12 @@ player:
     rudder_topic: '/rudder'             # extract: rudder indicator topic (std_msgs/Float64, or sensor_msgs/JointState when stamped)
     rudder_joint: rudder                # extract: name of the rudder joint in a JointState rudder topic
     rudder_unit: rad                    # extract: unit of the rudder value in the bag: 'rad' or 'deg' (rad | deg)
-    rudder_sign: 1.0                    # extract: sign of the rudder value: +1 if positive turns the ship to starboard, -1 if to port [-1, 1]
+    rudder_sign: 1.0                    # extract: sign of the rudder value: +1 if positive turns the ship to starboard, -1 if to port
     imu_yaw_offset_deg: 0.0             # extract: IMU mounting yaw: angle of the IMU x axis from the bow, counter-clockwise (deg) [-360, 360]
     rate_hz: 10.0                       # extract: identification rate: the output grid (Hz) [0.1, 1000]
     stamp_source: header                # extract: time of each message: 'header' (its stamp; Float64 has none and uses the log time) or 'log' (the bag's receive time) (header | log)
     gps_latency_s: 0.0                  # extract: subtracted from GPS times (use when the fixes are stamped on reception) [-10, 10]
+    max_stamp_skew_s: 5.0               # extract: a header stamp farther than this from the message's log time is rejected (a broken or unsynchronised clock: use stamp_source log for such bags) (s) [0.001, 1e+09]
     gps_sigma_m: 1.0                    # extract: horizontal GPS noise, 1 sigma (m), for the Kalman filter [0.001, 1000]
     accel_noise: 0.02                   # extract: accelerometer white noise density (m/s^2/sqrt(Hz)) for the Kalman filter [1e-06, 100]
     accel_bias_walk: 0.002              # extract: random walk of the accelerometer bias (m/s^2/sqrt(s)) [1e-09, 10]

@@ -66,6 +66,7 @@ class ExtractSettings:
     rate_hz: float = 10.0              # identification rate of the output grid
     stamp_source: str = 'header'       # 'header' (message stamps) | 'log' (bag receive times)
     gps_latency_s: float = 0.0         # subtracted from GPS times (when stamps are receive times)
+    max_stamp_skew_s: float = 5.0      # a header stamp farther than this from its log time is rejected
     gps_sigma_m: float = 1.0           # horizontal GPS noise (1 sigma) assumed by the Kalman filter
     accel_noise: float = 0.02          # m/s^2/sqrt(Hz): accelerometer white noise assumed by the filter
     accel_bias_walk: float = 0.002     # m/s^2/sqrt(s): random walk of the accelerometer bias
@@ -92,7 +93,7 @@ class ExtractSettings:
             err.append(f"stamp_source must be 'header' or 'log', got {self.stamp_source!r}")
         if self.rudder_mode not in ('hold', 'interp'):
             err.append(f"rudder_mode must be 'hold' or 'interp', got {self.rudder_mode!r}")
-        positive = ('rate_hz', 'gps_sigma_m', 'accel_noise', 'accel_bias_walk', 'no_accel_noise', 'max_speed_mps', 'max_gps_gap_s',
+        positive = ('rate_hz', 'max_stamp_skew_s', 'gps_sigma_m', 'accel_noise', 'accel_bias_walk', 'no_accel_noise', 'max_speed_mps', 'max_gps_gap_s',
                     'max_imu_gap_s', 'max_rudder_age_s')
         for name in positive:
             v = float(getattr(self, name))
@@ -124,6 +125,8 @@ SETTING_HELP = {
     'stamp_source': "time of each message: 'header' (its stamp; Float64 has none and uses the log time) "
                     "or 'log' (the bag's receive time)",
     'gps_latency_s': 'subtracted from GPS times (use when the fixes are stamped on reception)',
+    'max_stamp_skew_s': 'a header stamp farther than this from the message\'s log time is rejected (a broken '
+                        'or unsynchronised clock: use stamp_source log for such bags) (s)',
     'gps_sigma_m': 'horizontal GPS noise, 1 sigma (m), for the Kalman filter',
     'accel_noise': 'accelerometer white noise density (m/s^2/sqrt(Hz)) for the Kalman filter',
     'accel_bias_walk': 'random walk of the accelerometer bias (m/s^2/sqrt(s))',
@@ -144,7 +147,7 @@ SETTING_RANGES = {'rate_hz': (0.1, 1000.0), 'gps_sigma_m': (0.001, 1000.0), 'acc
                   'max_speed_mps': (0.1, 1000.0), 'jump_tolerance_m': (0.0, 1e6),
                   'max_gps_gap_s': (0.01, 3600.0), 'max_imu_gap_s': (0.001, 3600.0),
                   'max_rudder_age_s': (0.001, 3600.0), 'imu_yaw_offset_deg': (-360.0, 360.0),
-                  'gps_latency_s': (-10.0, 10.0)}
+                  'gps_latency_s': (-10.0, 10.0), 'max_stamp_skew_s': (0.001, 1.0e9)}
 
 
 # --------------------------------------------------------------------------- readers
@@ -535,12 +538,16 @@ class SensorDecoder:
         self._unit = math.pi / 180.0 if settings.rudder_unit == 'deg' else 1.0
         self._offset = math.radians(settings.imu_yaw_offset_deg)
         self._latency_ns = int(round(settings.gps_latency_s * 1e9))
+        self._skew_ns = int(round(settings.max_stamp_skew_s * 1e9))
 
     def _time(self, stream: str, msg, log_ns: int) -> Optional[int]:
         if self.s.stamp_source == 'header' and hasattr(msg, 'header'):
             t = _stamp_ns(msg.header)
             if t <= 0:
                 self.rejected[f'{stream}: zero stamp'] += 1
+                return None
+            if abs(t - log_ns) > self._skew_ns:
+                self.rejected[f'{stream}: stamp more than {self.s.max_stamp_skew_s:g} s from the log time'] += 1
                 return None
         else:
             t = log_ns
@@ -628,7 +635,7 @@ class SensorDecoder:
         if abs(delta) > math.radians(90.0):
             self.rejected['rudder: angle beyond 90 deg (wrong unit?)'] += 1
             return None
-        t = self._time('rudder', msg, log_ns) if msgtype == JOINTSTATE else self._time('rudder', object(), log_ns)
+        t = self._time('rudder', msg, log_ns)      # Float64 has no header: its log time
         if t is None:
             return None
         self._last['rudder'] = t

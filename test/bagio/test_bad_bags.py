@@ -14,6 +14,7 @@ from ship_ident.bagio.read import BagReadError, ExtractSettings, read_sensors
 from ship_ident.bagio.write import Outgoing, write_messages
 
 T0_NS = 1_700_000_000 * 1_000_000_000
+NS_PER_S = 1_000_000_000
 
 
 def _copy(msgs):
@@ -186,3 +187,20 @@ def test_an_outlier_first_fix_and_a_real_relocation(tmp_path, usv_truth_hi, usv_
         gps[k].values['latitude'] += float(rng.uniform(0.01, 0.05)) * (1 if k % 2 else -1)
     res = extract(write_messages(tmp_path / 'scatter', msgs))
     assert res.rejected['gps: impossible jump'] == 30 and not res.rejected['gps: re-acquired after a jump']
+
+
+def test_a_stamp_far_in_the_future_is_rejected_not_blocking(tmp_path, usv_truth_hi, usv_messages):
+    """One message stamped a day ahead must not make every later one look out of order."""
+    msgs = _copy(usv_messages)
+    gps = [m for m in msgs if m.topic == '/gps/fix']
+    imu = [m for m in msgs if m.topic == '/imu/data']
+    gps[40].values['stamp_ns'] += 86400 * NS_PER_S
+    imu[400].values['stamp_ns'] += 86400 * NS_PER_S
+    imu[401].values['stamp_ns'] = 0
+    res = extract(write_messages(tmp_path / 'future', msgs))
+    assert res.rejected['gps: stamp more than 5 s from the log time'] == 1
+    assert res.rejected['imu: stamp more than 5 s from the log time'] == 1
+    assert res.rejected['imu: zero stamp'] == 1
+    assert not any('not increasing' in k for k in res.rejected)
+    err = errors_vs_truth(res.traj, usv_truth_hi)
+    assert err["u"] < 0.05 and err["v"] < 0.05 and len(res.traj) == 601

@@ -24,7 +24,9 @@ def _stamp(sec, nsec):
 @given(status=st.integers(-5, 5), lat=FLOATS, lon=FLOATS, alt=FLOATS, sec=st.integers(-5, 2**31), nsec=st.integers(0, 10**9 - 1))
 def test_gps_decoder_total(status, lat, lon, alt, sec, nsec):
     dec = SensorDecoder(ExtractSettings())
-    out = dec.gps(NS(header=_stamp(sec, nsec), status=NS(status=status), latitude=lat, longitude=lon, altitude=alt), 1)
+    log_ns = max(1, sec * 10**9 + nsec + 100_000_000)      # received 0.1 s after its stamp
+    out = dec.gps(NS(header=_stamp(sec, nsec), status=NS(status=status), latitude=lat, longitude=lon, altitude=alt),
+                  log_ns)
     if out is None:
         assert sum(dec.rejected.values()) == 1
     else:

@@ -271,3 +271,13 @@ def test_raw_messages_convert_to_rclpy(tmp_path, storage, name):
             else:
                 assert list(ros.name) == ['rudder'] and list(ros.position) == list(m.msg.position)
     assert seen == {'NavSatFix', 'Imu', 'JointState'}
+
+
+def test_config_player_yaml_lists_every_parameter_with_its_default():
+    import yaml
+    from ship_ident.ros.player_node import PARAMETERS
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[2] / 'config' / 'player.yaml').read_text())
+    values = cfg['player']['ros__parameters']
+    assert set(values) == {s.name for s in PARAMETERS}
+    for s in PARAMETERS:
+        assert values[s.name] == s.default and type(values[s.name]) is type(s.default), s.name
