@@ -299,7 +299,8 @@ class PlayerNode(Node):
         return [self.pub_state, self.pub_rudder, self.pub_odom]
 
     def _wait_for_subscribers(self):
-        ready = all(pub.get_subscription_count() > 0 for pub in self._sample_publishers())
+        pubs = [self.pub_state] if self._wait_deadline == float('inf') else self._sample_publishers()
+        ready = all(pub.get_subscription_count() > 0 for pub in pubs)
         if ready or time.monotonic() >= self._wait_deadline:
             if not ready:
                 self.get_logger().warning('no subscriber on every ship/* topic yet; starting anyway')
