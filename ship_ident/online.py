@@ -930,6 +930,11 @@ class OnlineIdentifier:
         self.last_published_method = name
         return Prediction(stamp=ev.t + self.dt, uvr=preds[name], method=name, state_stamp=ev.t)
 
+    @property
+    def last_predictions(self) -> Tuple[Optional[float], Dict[str, np.ndarray]]:
+        """(stamp of the latest paired-able state, every predictor's prediction made at it)."""
+        return self._pending_t, dict(self._pending)
+
     def predict_all(self, s: np.ndarray) -> Dict[str, np.ndarray]:
         out = {}
         if self.rls.ready:

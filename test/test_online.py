@@ -314,3 +314,25 @@ def test_rudder_history_is_bounded():
     assert len(f._rudders) <= 256
     f.on_state(1.0, 5.0, 0.0, 0.0, src=10_000)
     assert len(f._rudders) == 1
+
+
+@pytest.mark.parametrize('agent', ['none', 'per-ddpg'])
+def test_demo_command_runs_and_writes_its_outputs(agent, tmp_path):
+    import json
+    import subprocess
+    import sys
+    out = tmp_path / 'demo'
+    # with the agent, 10x real time gives its worker time to start (a few seconds) and to sync
+    speed = '0' if agent == 'none' else '10'
+    p = subprocess.run([sys.executable, '-m', 'ship_ident', 'demo', '--duration', '80', '--speed', speed,
+                        '--warmup', '100', '--window', '200', '--agent', agent, '--out', str(out)],
+                       capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    assert 'window metrics' in p.stdout and 'persistence' in p.stdout
+    summary = json.loads((out / 'summary.json').read_text())
+    assert summary['samples'] == 801
+    assert summary['window']['rls']['skill'] > 0.9
+    assert (out / 'demo.png').stat().st_size > 10_000
+    assert (out / 'rls' / 'metadata.json').is_file()
+    if agent == 'per-ddpg':
+        assert 'per-ddpg' in summary['window'] and (out / 'per-ddpg' / 'weights.safetensors').is_file()
