@@ -120,7 +120,7 @@ def _figure(path, rec, names, ship, curve):
     t_last = float(np.max(t[filled]))
     sel = filled & (t >= t_last - 300.0)          # the last 300 s, where the models have learned
     t = np.where(filled, t, -np.inf)
-    fig, axes = plt.subplots(4, 1, figsize=(10, 11), sharex=False)
+    fig, axes = plt.subplots(5, 1, figsize=(10, 13), sharex=False)
     labels = (('u', 'u (m/s)', 1.0), ('v', 'v (m/s)', 1.0), ('r', 'r (deg/s)', 180 / math.pi))
     colors = {'per-ddpg': 'C1', 'per-ddpg-faithful': 'C1', 'ddpg': 'C1', 'rls': 'C2'}
     for i, (key, lab, k) in enumerate(labels):
@@ -138,6 +138,20 @@ def _figure(path, rec, names, ship, curve):
             ax.legend(loc='best', fontsize=8)
             ax.set_title(f'{ship}: online one-step predictions against truth (last 300 s)')
     ax = axes[3]
+    sc = np.nanmax(np.abs(rec['truth'][sel]), axis=0)
+    sc = np.where(sc > 0, sc, 1.0)
+    prev = np.vstack([np.full((1, 3), np.nan), rec['truth'][:-1]])      # persistence: the state itself
+    errs = {name: rec['pred'][name] for name in names}
+    errs['persistence'] = prev
+    for name, p in errs.items():
+        e = np.mean(np.abs(p - rec['truth']) / sc, axis=1)
+        ok = sel & np.isfinite(e) & (e > 0)
+        if ok.any():
+            ax.semilogy(t[ok], e[ok], lw=0.8, color=colors.get(name, 'C7'), label=name)
+    ax.set_ylabel('|one-step error| (norm.)')
+    ax.grid(True, alpha=0.3, which='both')
+    ax.legend(loc='best', fontsize=8)
+    ax = axes[4]
     for name in names + ['persistence']:
         c = [(ts, sk) for ts, d in curve for n2, sk in d.items() if n2 == name]
         if c:
