@@ -648,7 +648,7 @@ class Trainer:
 
     def __init__(self, method_name: str, seed: int = 0, hyperparameters: Optional[dict] = None,
                  initial=None, updates_per_sample: float = 0.0, sync_period_s: float = 1.0, burst: int = 4,
-                 warmup: int = 300, mode: str = 'process', queue_size: int = 64, batch_rows: int = 8,
+                 warmup: int = 300, mode: str = 'process', queue_size: int = 64, batch_rows: int = 256,
                  torch_threads: int = 1, idle_pause_s: float = 5.0):
         if mode not in ('process', 'thread'):
             raise OnlineError(f'trainer mode must be process or thread, got {mode!r}')
@@ -656,7 +656,7 @@ class Trainer:
             raise OnlineError(f'updates_per_sample must be >= 0, got {updates_per_sample}')
         self.method_name = method_name
         self.mode = mode
-        self.batch_rows = max(1, int(batch_rows))
+        self.max_rows = max(1, int(batch_rows))     # flushed at the latest when this many wait
         self._rows: List[np.ndarray] = []
         self.dropped_rows = 0
         self.sent_rows = 0
@@ -684,9 +684,10 @@ class Trainer:
         return self._worker.is_alive()
 
     def submit(self, s: np.ndarray, s_next: np.ndarray) -> None:
-        """Queue one transition (sent in batches of ``batch_rows``; see :meth:`flush`)."""
+        """Queue one transition locally; :meth:`flush` (called from :meth:`poll`, or when
+        ``max_rows`` are waiting) hands them to the worker in one batch."""
         self._rows.append(np.concatenate([s, s_next]))
-        if len(self._rows) >= self.batch_rows:
+        if len(self._rows) >= self.max_rows:
             self.flush()
 
     def flush(self) -> None:
@@ -875,6 +876,7 @@ class OnlineIdentifier:
         self.last_published_method: Optional[str] = None
         self.agent_syncs = 0
         self._agent_weights = None
+        self._todo = None
         if self.resumed:
             for m in (self.agent, self.rls):
                 if m is not None and m.scaler.fitted:
@@ -897,23 +899,22 @@ class OnlineIdentifier:
     def on_rudder(self, delta: float, src: Optional[float] = None) -> bool:
         return self.former.on_rudder(delta, src)
 
-    def on_state(self, t: float, u: float, v: float, r: float, src: Optional[float] = None) -> Optional[Prediction]:
+    def on_state(self, t: float, u: float, v: float, r: float, src: Optional[float] = None,
+                 defer_learning: bool = False) -> Optional[Prediction]:
+        """Judge a state and return the prediction to publish (or None).
+
+        With ``defer_learning`` the transition this state completes is learned (RLS, window, hand-off
+        to the worker) only by :meth:`learn_pending`, which the node calls right after publishing, so
+        that none of it sits between a state's arrival and its prediction's publication (the
+        prediction then comes from the models as they were one sample earlier)."""
+        if self._todo is not None:
+            self.learn_pending()
         ev = self.former.on_state(t, u, v, r, src)
         if ev.transition is not None:
             s_prev, s = ev.transition
-            if self._pending_t == ev.prev_t:
-                self.window.add(s_prev, s, self._pending)
-            self.rls.observe(s_prev, s)
-            if self.trainer is not None:
-                self.trainer.submit(s_prev, s)
-            self.n_transitions += 1
-            if self.metric_scale is None:
-                self._maxabs = np.maximum(self._maxabs, np.abs(s_prev[:3]))
-                if self.warm:
-                    self.metric_scale = np.where(self._maxabs > 0, self._maxabs, 1.0)
-            self._eval_counter += 1
-            if self.config.method == 'best' and self._eval_counter % 10 == 0:
-                self._update_selector()
+            self._todo = (s_prev, s, self._pending if self._pending_t == ev.prev_t else None)
+            if not defer_learning:
+                self.learn_pending()
         if not ev.predict:
             return None
         preds = self.predict_all(ev.s)
@@ -929,6 +930,26 @@ class OnlineIdentifier:
         self.n_published += 1
         self.last_published_method = name
         return Prediction(stamp=ev.t + self.dt, uvr=preds[name], method=name, state_stamp=ev.t)
+
+    def learn_pending(self) -> None:
+        """Learn from the transition the last state completed (see :meth:`on_state`)."""
+        todo, self._todo = self._todo, None
+        if todo is None:
+            return
+        s_prev, s, preds = todo
+        if preds is not None:
+            self.window.add(s_prev, s, preds)
+        self.rls.observe(s_prev, s)
+        if self.trainer is not None:
+            self.trainer.submit(s_prev, s)
+        self.n_transitions += 1
+        if self.metric_scale is None:
+            self._maxabs = np.maximum(self._maxabs, np.abs(s_prev[:3]))
+            if self.warm:
+                self.metric_scale = np.where(self._maxabs > 0, self._maxabs, 1.0)
+        self._eval_counter += 1
+        if self.config.method == 'best' and self._eval_counter % 10 == 0:
+            self._update_selector()
 
     @property
     def last_predictions(self) -> Tuple[Optional[float], Dict[str, np.ndarray]]:
@@ -1013,6 +1034,7 @@ class OnlineIdentifier:
         self._maxabs = np.zeros(3)
         self.resumed = False
         self._pending, self._pending_t = {}, None
+        self._todo = None
 
     def close(self) -> None:
         if self.trainer is not None:

@@ -269,7 +269,7 @@ class IdentifierNode(Node):
         t = cv.stamp_to_sec(msg.header.stamp)
         tw = msg.twist
         u, v, r = cv.body_flu_to_frd(tw.linear.x, tw.linear.y, tw.angular.z)
-        pred = self.core.on_state(t, u, v, r, info.get('source_timestamp') or None)
+        pred = self.core.on_state(t, u, v, r, info.get('source_timestamp') or None, defer_learning=True)
         if pred is not None:
             out = TwistStamped()
             out.header.stamp = _stamp(pred.stamp)
@@ -282,6 +282,7 @@ class IdentifierNode(Node):
         # housekeeping right after the publication, when the next state is furthest away
         t1 = time.perf_counter()
         self._cb_max = max(self._cb_max, t1 - t0)
+        self.core.learn_pending()            # after the publication: RLS, window, hand-off
         now = time.monotonic()
         if now >= self._next_poll:
             self._next_poll = now + self._poll_period

@@ -1,0 +1,273 @@
+"""Latency, CPU and memory of the identifier (training on) and the predictor, at 10 and 100 Hz input.
+
+    .venv/bin/python benchmarks/latency.py [--seconds 30] [--quick]
+
+For each configuration it starts, each in its own process on a private ROS domain (loopback only):
+the simulator (Mariner 20/20 zigzag at 10 Hz, ``real_time_factor`` 1 or 10 -> 10 or 100 states per
+wall second), the node under test, a bare relay node (republishes every /ship/state on /relay/state
+at once, nothing else: the floor of what any rclpy node can do here) and the observer
+(test/ros/observer_identifier.py). Two latencies are printed:
+
+* inside the node: from a state's arrival (rmw ``received_timestamp``) to its prediction's
+  publication, as the node measures it and publishes on /diagnostics (p50/p99 over its last 5000);
+* across processes: from the simulator's sending of a state to the node's sending of its
+  prediction, both from the publishers' DDS source timestamps (``MessageInfo.source_timestamp``),
+  beside the same figure for the relay in the same run, and their ratio (only that ratio means
+  anything on a shared machine).
+
+The identifier is measured once its PER-DDPG agent publishes (the agent predicting, the training
+worker updating all along); with ``trainer`` process (the default) and thread, which is what the
+choice of the default rests on. CPU (% of one core) and peak resident memory come from /proc for each
+process, the identifier's training worker counted separately. Printed, never asserted.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+OBSERVER = REPO / 'test' / 'ros' / 'observer_identifier.py'
+PY = sys.executable
+CLK = os.sysconf('SC_CLK_TCK')
+
+
+def ros_env():
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env.setdefault('ROS_DOMAIN_ID', str(150 + os.getpid() % 60))
+    env.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+# -- the bare relay ------------------------------------------------------------------------------
+def relay_main():
+    import rclpy
+    from rclpy.node import Node
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from geometry_msgs.msg import TwistStamped
+
+    class Relay(Node):
+        def __init__(self):
+            super().__init__('relay')
+            qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.BEST_EFFORT)
+            qos_out = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+            self.pub = self.create_publisher(TwistStamped, '/relay/state', qos_out)
+            self.create_subscription(TwistStamped, '/ship/state', self.pub.publish, qos_in)
+
+    rclpy.init()
+    node = Relay()
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, Exception):
+        pass
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+# -- /proc sampling --------------------------------------------------------------------------------
+def _children(pid):
+    out = []
+    try:
+        for p in os.listdir('/proc'):
+            if p.isdigit():
+                try:
+                    with open(f'/proc/{p}/stat') as f:
+                        fields = f.read().rsplit(')', 1)[1].split()
+                    if int(fields[1]) == pid:
+                        out.append(int(p))
+                except OSError:
+                    pass
+    except OSError:
+        pass
+    return out
+
+
+def _sample(pid):
+    """(cpu seconds, rss bytes) of a process, or None."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            fields = f.read().rsplit(')', 1)[1].split()
+        cpu = (int(fields[11]) + int(fields[12])) / CLK
+        rss = int(fields[21]) * os.sysconf('SC_PAGE_SIZE')
+        return cpu, rss
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+class Monitor:
+    def __init__(self, procs):
+        self.procs = dict(procs)      # name -> pid
+        self.samples = []             # (wall, {name: (cpu, rss)})
+
+    def poll(self):
+        now = time.time()
+        snap = {}
+        for name, pid in list(self.procs.items()):
+            s = _sample(pid)
+            if s:
+                snap[name] = s
+            if name == 'identifier':
+                for c in _children(pid):
+                    cs = _sample(c)
+                    if cs and cs[1] > 50e6:          # the training worker (not the resource tracker)
+                        snap['identifier:trainer'] = cs
+        self.samples.append((now, snap))
+
+    def summary(self, t_from):
+        rows = {}
+        sel = [s for s in self.samples if s[0] >= t_from]
+        if len(sel) < 2:
+            return rows
+        (t0, a), (t1, b) = sel[0], sel[-1]
+        for name in b:
+            if name in a:
+                rows[name] = {'cpu_pct': 100.0 * (b[name][0] - a[name][0]) / (t1 - t0),
+                              'rss_mb': max(s[1][name][1] for s in sel if name in s[1]) / 1e6}
+        return rows
+
+
+# -- one configuration -----------------------------------------------------------------------------
+def _start(args, log, env):
+    return subprocess.Popen([str(a) for a in args], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=REPO)
+
+
+def _stop(p, sig=signal.SIGINT):
+    if p.poll() is None:
+        p.send_signal(sig)
+        try:
+            p.wait(20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def run_config(name, node_args, rtf, seconds, tmp, wait_key=None, lead_s=0.0):
+    env = ros_env()
+    out = Path(tmp) / f'{name}.json'
+    log = open(Path(tmp) / f'{name}.log', 'w')
+    total = lead_s + seconds + 25.0
+    obs = _start([PY, OBSERVER, out, '--timeout', total, '--relay'], log, env)
+    relay = _start([PY, __file__, '--relay'], log, env)
+    node = _start([PY, '-m'] + node_args, log, env)
+    time.sleep(1.0)
+    sim = _start([PY, '-m', 'ship_ident.ros.simulator_node', '--ros-args', '-p', f'real_time_factor:={rtf}',
+                  '-p', 'wait_for_subscribers_s:=30.0', '-p', 'publish_clock:=false', '-p', 'log_period_s:=0.0',
+                  '-p', 'maneuver:=zigzag'], log, env)
+    mon = Monitor({'identifier' if 'identifier' in node_args[0] else 'predictor': node.pid, 'relay': relay.pid,
+                   'simulator': sim.pid, 'observer': obs.pid})
+    try:
+        while obs.poll() is None:
+            mon.poll()
+            time.sleep(1.0)
+    finally:
+        for p in (sim, node, relay, obs):
+            _stop(p)
+        log.close()
+    rec = json.loads(out.read_text())
+    diags = [d for d in rec['diagnostics'] if d.get('_name', '').startswith(('identifier', 'predictor'))]
+    # measurement window: from the first diagnostics where wait_key holds (the agent publishing)
+    t_from = None
+    for d in diags:
+        if wait_key is None or wait_key(d):
+            t_from = d['_wall'] + 1.0
+            break
+    if t_from is None:
+        return {'name': name, 'error': f'condition never met; last diagnostics {diags[-1:] }'}
+    t_to = t_from + seconds
+    st = {s[0]: s[4] for s in rec['state']}                 # stamp -> source ns
+    dt_ns = 100_000_000
+    pred_lat = [p[4] - st[p[0] - dt_ns] for p in rec['prediction']
+                if p[0] - dt_ns in st and t_from * 1e9 <= st[p[0] - dt_ns] <= t_to * 1e9]
+    relay_lat = [r[4] - st[r[0]] for r in rec['relay'] if r[0] in st and t_from * 1e9 <= st[r[0]] <= t_to * 1e9]
+    n_states = sum(1 for s in st.values() if t_from * 1e9 <= s <= t_to * 1e9)
+    last = [d for d in diags if d['_wall'] <= t_to + 1.5][-1]
+    res = {'name': name, 'rate_per_wall_s': 10 * rtf, 'states': n_states, 'predictions': len(pred_lat),
+           'inside_p50_ms': float(last.get('latency_p50_ms', 'nan')),
+           'inside_p99_ms': float(last.get('latency_p99_ms', 'nan')),
+           'inside_n': int(float(last.get('latency_n', 0)))}
+    for key, lat in (('node', pred_lat), ('relay', relay_lat)):
+        if lat:
+            a = np.asarray(lat) / 1e6
+            res[f'{key}_p50_ms'] = float(np.percentile(a, 50))
+            res[f'{key}_p99_ms'] = float(np.percentile(a, 99))
+    if 'node_p50_ms' in res and 'relay_p50_ms' in res:
+        res['ratio_p50'] = res['node_p50_ms'] / res['relay_p50_ms']
+        res['ratio_p99'] = res['node_p99_ms'] / res['relay_p99_ms']
+    res['published_method'] = last.get('published_method', last.get('method'))
+    res['updates_per_s'] = last.get('updates_per_s')
+    res['resources'] = mon.summary(t_from)
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--relay', action='store_true', help=argparse.SUPPRESS)
+    ap.add_argument('--seconds', type=float, default=30.0, help='measured wall seconds per configuration')
+    ap.add_argument('--quick', action='store_true', help='only the identifier (process) at 100 Hz')
+    args = ap.parse_args()
+    if args.relay:
+        relay_main()
+        return 0
+    tmp = tempfile.mkdtemp(prefix='ship_ident_latency_')
+    # a model for the predictor: trained offline on a simulated zigzag (the served model's method
+    # does not matter for the node's latency; per-ddpg is the mission's)
+    csv, model = Path(tmp) / 'zz.csv', Path(tmp) / 'model'
+    subprocess.run([PY, '-m', 'ship_ident', 'simulate', '--duration', '300', '--out', csv], check=True,
+                   capture_output=True)
+    subprocess.run([PY, '-m', 'ship_ident', 'train', '--data', csv, '--method', 'per-ddpg', '--budget-s', '20',
+                    '--quiet', '--out', model], check=True, capture_output=True)
+    agent_on = (lambda d: d.get('published_method') == 'per-ddpg' and float(d.get('updates_per_s', 0)) > 0)
+    ident = lambda trainer, warm: ['ship_ident.ros.identifier_node', '--ros-args', '-p', f'trainer:={trainer}',
+                                   '-p', f'warmup_samples:={warm}', '-p', 'sync_period_s:=1.0']
+    configs = [('identifier process 100 Hz', ident('process', 300), 10.0, agent_on, 10.0)]
+    if not args.quick:
+        configs += [
+            ('identifier thread 100 Hz', ident('thread', 300), 10.0, agent_on, 10.0),
+            ('identifier process 10 Hz', ident('process', 100), 1.0, agent_on, 15.0),
+            ('predictor 100 Hz', ['ship_ident.ros.predictor_node', '--ros-args', '-p', f'model_path:={model}'],
+             10.0, None, 0.0),
+            ('predictor 10 Hz', ['ship_ident.ros.predictor_node', '--ros-args', '-p', f'model_path:={model}'],
+             1.0, None, 0.0),
+        ]
+    results = []
+    for name, node_args, rtf, cond, lead in configs:
+        print(f'... {name}', flush=True)
+        r = run_config(name.replace(' ', '_'), node_args, rtf, args.seconds, tmp, cond, lead)
+        r['name'] = name
+        results.append(r)
+        print(json.dumps(r), flush=True)
+    print(f'\nlatency, state -> prediction (ms); {args.seconds:g} s measured per row; machine load '
+          f'{os.getloadavg()[0]:.1f} (2 cores)')
+    print(f'{"configuration":<28} {"inside p50":>10} {"p99":>7} | {"DDS node p50":>12} {"p99":>7} | '
+          f'{"relay p50":>9} {"p99":>7} | {"ratio p50":>9} {"p99":>6} | {"preds/states":>12}')
+    for r in results:
+        if 'error' in r:
+            print(f'{r["name"]:<28} {r["error"][:100]}')
+            continue
+        f = lambda k: f'{r.get(k, float("nan")):.2f}'
+        print(f'{r["name"]:<28} {f("inside_p50_ms"):>10} {f("inside_p99_ms"):>7} | {f("node_p50_ms"):>12} '
+              f'{f("node_p99_ms"):>7} | {f("relay_p50_ms"):>9} {f("relay_p99_ms"):>7} | {f("ratio_p50"):>9} '
+              f'{f("ratio_p99"):>6} | {r["predictions"]:>5}/{r["states"]:<6}')
+    print(f'\nCPU (% of one core) and peak RSS (MB) during the measurement')
+    for r in results:
+        if 'resources' in r:
+            print(f'{r["name"]:<28} ' + '  '.join(f'{k} {v["cpu_pct"]:.0f}% {v["rss_mb"]:.0f} MB'
+                                                  for k, v in sorted(r['resources'].items())))
+    print(f'\nlogs and records in {tmp}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
