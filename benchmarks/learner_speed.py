@@ -12,8 +12,10 @@ the model's own u, v, r fed back; psi integrated from r, Eq. 1-c) with its headi
 
 Each run is ``NAME`` or ``NAME:{json hyperparameters}`` (e.g. ``'per-ddpg:{"per": false}'``).
 Prints, per run: validation RMSE / R² / skill against training wall time, then a summary with the
-update-step cost (ms, median of 5 x 50 updates after training), the P-time (median over 7 x 2000
-single-state predictions) and the free-run errors. Timings are wall-clock on whatever else the
+update-step cost (ms, median of 5 x 50 updates after training), the P-time (median, and the
+fastest, of 7 runs of 2000 single-state predictions: the fastest is the least disturbed by other
+processes) and the free-run errors (psi_end: heading error at the end of the validation segment,
+psi_max: the largest over it, degrees). Timings are wall-clock on whatever else the
 machine runs: the load average is printed at the start and the end.
 """
 from __future__ import annotations
@@ -141,6 +143,7 @@ def main(argv=None):
                 m.predict(x)
             ts.append((time.perf_counter() - t0) / 2000)
         row['p_time_s'] = float(np.median(ts))
+        row['p_time_min_s'] = float(np.min(ts))
         # update-step cost: median of 5 x 50 updates (after training; the model is not evaluated again)
         us = []
         for _ in range(5):
@@ -154,12 +157,12 @@ def main(argv=None):
     print('\nSummary (validation, training-MaxAbs units; persistence RMSE '
           f'{summary[0]["pers_rmse"].mean():.3e}, R2 {1.0:.3f}):')
     print(f'{"run":<34} {"steps":>7} {"T_s":>6} {"RMSE":>10} {"u":>9} {"v":>9} {"r":>9} {"R2":>8} {"R2inc":>7} '
-          f'{"skill":>6} {"upd_ms":>7} {"P_time_s":>9} {"free_RMSE":>10} {"psi_end":>7} {"psi_max":>7}')
+          f'{"skill":>6} {"upd_ms":>7} {"P_time_s":>9} {"P_min_s":>9} {"free_RMSE":>10} {"psi_end":>7} {"psi_max":>7}')
     for r in summary:
         fr = f'{r["free_rmse"].mean():10.3e} {r["herr_end"]:7.2f} {r["herr_max"]:7.2f}' if 'free_rmse' in r else ''
         print(f'{r["run"][:34]:<34} {r["steps"]:7d} {r["t_time_s"]:6.1f} {r["rmse"].mean():10.3e} {r["rmse"][0]:9.2e} '
               f'{r["rmse"][1]:9.2e} {r["rmse"][2]:9.2e} {r["r2"].mean():8.5f} {r["r2_inc"].mean():7.4f} '
-              f'{r["skill"]:6.3f} {r["update_ms"]:7.2f} {r["p_time_s"]:9.2e} {fr}')
+              f'{r["skill"]:6.3f} {r["update_ms"]:7.2f} {r["p_time_s"]:9.2e} {r["p_time_min_s"]:9.2e} {fr}')
 
 
 if __name__ == '__main__':

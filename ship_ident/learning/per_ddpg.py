@@ -33,6 +33,7 @@ See docs/learner.md for the measurements behind the choices.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -173,6 +174,7 @@ class PerDdpg(Method):
         self._pending: List[Tuple[np.ndarray, np.ndarray]] = []   # online, before warm-up
         self._ou = np.zeros(ACTION_DIM)
         self._np_actor: Optional[NumpyActor] = None
+        self._si_actor: Optional[NumpyActor] = None
         self._fraction = 0.0        # schedule position in [0, 1]
         self._out_scale = None
         if hp.scale is not None:
@@ -357,7 +359,8 @@ class PerDdpg(Method):
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._online_params, hp.tau)
         self.steps += 1
-        self._np_actor = None
+        self._np_actor = None      # the NumPy copies are rebuilt on the next predict
+        self._si_actor = None
         return float(loss.detach()), float(np.mean(r))
 
     def _threads(self):
@@ -557,14 +560,36 @@ class PerDdpg(Method):
     def _predict_normalised(self, s_n: np.ndarray) -> np.ndarray:
         return self._decode(s_n, self._predictor()(s_n))
 
+    def _si_predictor(self) -> NumpyActor:
+        """The actor with the MaxAbs scaling and the decoding folded into its first and last layers.
+
+        x_n @ W0 = x @ (W0 / scale); for the residual codes the SI prediction is
+        s[:3] + h @ (Wl * c) + bl * c with c = scale[:3] * sigma_delta (or scale[:3]).
+        """
+        if self._si_actor is None:
+            npa = self._predictor()
+            fast = copy.copy(npa)
+            fast.W = list(npa.W)
+            fast.b = list(npa.b)
+            fast.W[0] = npa.W[0] / self.scaler.scale[:, None]
+            if self.hp.parameterisation != 'absolute':
+                c = self._out_scale * (self.sigma_delta if self.hp.parameterisation == 'scaled_residual' else 1.0)
+                fast.W[-1] = npa.W[-1] * c[None, :]
+                fast.b[-1] = npa.b[-1] * c
+            self._si_actor = fast
+        return self._si_actor
+
     def predict(self, s: np.ndarray) -> np.ndarray:
         if self._out_scale is None or self.sigma_delta is None:
             raise MethodError(f'{self.name}: predict() before the model was fitted or warmed up')
         s = np.asarray(s, dtype=float)
         if s.shape[-1:] != (STATE_DIM,) or s.ndim > 2:
             raise MethodError(f'{self.name}: predict() takes a state (4,) or a batch (N, 4), got shape {s.shape}')
-        s_n = s / self.scaler.scale
-        return self._predict_normalised(s_n) * self._out_scale
+        z = self._si_predictor()(s)
+        if self.hp.parameterisation == 'absolute':
+            return z * self._out_scale
+        z += s[..., :ACTION_DIM]
+        return z
 
     # -- persistence -------------------------------------------------------------------------------
     def get_state(self) -> Tuple[dict, Dict[str, np.ndarray]]:

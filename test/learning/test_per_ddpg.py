@@ -141,6 +141,13 @@ def test_predict_shapes_and_errors():
     m.fit(S, Sn, n_steps=3)
     assert m.predict(S[0]).shape == (3,)
     assert m.predict(S[:7]).shape == (7, 3)
+    # the folded SI predictor equals normalise -> actor -> decode -> de-normalise
+    ref = m._predict_normalised(S[:50] / m.scaler.scale) * m.scaler.scale[:3]
+    assert np.allclose(m.predict(S[:50]), ref, rtol=1e-12, atol=1e-12)
+    f = make_method('per-ddpg-faithful', seed=0)
+    f.fit(S, Sn, n_steps=3)
+    ref = f._predict_normalised(S[:50] / f.scaler.scale) * f.scaler.scale[:3]
+    assert np.allclose(f.predict(S[:50]), ref, rtol=1e-12, atol=1e-12)
     # the untrained scaled-residual actor starts near persistence
     assert np.allclose(m.predict(S[:7]), S[:7, :3], atol=0.05 * np.abs(S[:, :3]).max(0))
     with pytest.raises(MethodError, match='shape'):
