@@ -48,11 +48,16 @@ from typing import Any, Callable, Dict, Iterable, Mapping, Optional, Sequence, T
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.parameter import Parameter
 
 from ship_ident.errors import ShipIdentError
 
-__all__ = ['ParamsError', 'ParamSpec', 'Params', 'declare', 'validate_value', 'params_file_dict']
+__all__ = ['ParamsError', 'ParamSpec', 'Params', 'declare', 'validate_value', 'params_file_dict',
+           'RCLError', 'rcl_error_text']
+
+#: what ``rclpy.init`` raises for a malformed ``--ros-args`` rule (``-p name``) or params file
+RCLError = _rclpy.RCLError
 
 
 class ParamsError(ShipIdentError):
@@ -305,3 +310,15 @@ def params_file_dict(node_name: str, specs: Iterable[ParamSpec]) -> dict:
         v = _coerce(s, s.default)
         values[s.name] = list(v) if isinstance(v, tuple) else v
     return {node_name: {'ros__parameters': values}}
+
+
+def rcl_error_text(exc: BaseException) -> str:
+    """rcl's message for a bad ``--ros-args`` rule or params file, without its C source locations.
+
+    ``failed to initialize rcl: Couldn't parse params file: '--params-file x.yaml'. Error: Error
+    opening YAML file, at /src/parser.c:271, at ...`` -> ``... Error: Error opening YAML file``.
+    """
+    text = str(exc).strip()
+    cut = text.find(', at /')
+    text = text[:cut] if cut > 0 else text
+    return text.replace('failed to initialize rcl: ', 'invalid ROS arguments: ', 1)

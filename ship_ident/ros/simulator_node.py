@@ -18,7 +18,8 @@ topic              type                      content
 =================  ========================  ====================================================
 
 The topic names are relative, so in the root namespace they are ``/ship/state`` etc.; remap or
-push a namespace as usual. Publishers are reliable, keep-last 100 (/clock: keep-last 10).
+push a namespace as usual. Publishers are reliable, keep-last 100 (a subscriber that falls more
+than 100 samples behind loses the oldest).
 
 Time. Every header stamp is the simulation time ``t`` of its sample: the first sample is stamped
 0.0 s, the k-th ``k / rate_hz`` — the same ``t`` as the CSV of ``ship-ident simulate``. These are
@@ -44,15 +45,17 @@ stopped. SIGINT or SIGTERM stop it cleanly (status 0). A bad parameter value is 
 stderr and exit status 2.
 """
 import math
+import signal
 import sys
 import time
 
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from builtin_interfaces.msg import Time
@@ -129,7 +132,7 @@ class SimulatorNode(Node):
         self.pub_state = self.create_publisher(TwistStamped, 'ship/state', qos)
         self.pub_rudder = self.create_publisher(Float64, 'ship/rudder', qos)
         self.pub_odom = self.create_publisher(Odometry, 'ship/odom', qos)
-        self.pub_clock = (self.create_publisher(ClockMsg, '/clock', QoSProfile(depth=10))
+        self.pub_clock = (self.create_publisher(ClockMsg, '/clock', qos)
                           if p['publish_clock'] else None)
 
         self.published = 0              # samples published so far
@@ -270,25 +273,41 @@ class SimulatorNode(Node):
 
 
 def main(args=None):
+    """Run the node; returns the exit status (0 done or stopped by SIGINT/SIGTERM, 2 bad input).
+
+    Signals are handled here rather than by rclpy's handlers: SIGINT or SIGTERM sets a flag that the
+    spin loop (``spin_once`` with a 0.1 s timeout) checks, so the node is always destroyed and rclpy
+    shut down in order, whatever the executor was doing when the signal came.
+    """
+    stop = []
     rc = 0
+    node = None
     try:
-        rclpy.init(args=args)
-        node = None
-        try:
-            node = SimulatorNode()
-            rclpy.spin_until_future_complete(node, node.finished)
-            if node.finished.done():
-                node.wait_for_acknowledgements()
-        except ShipIdentError as exc:
-            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
-            rc = 2
-        finally:
-            if node is not None:
-                node.destroy_node()
-            if rclpy.ok():
-                rclpy.shutdown()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass        # SIGINT / SIGTERM: a clean stop
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except params.RCLError as exc:               # a malformed --ros-args rule or params file
+        print(f'{NODE_NAME}: error: {params.rcl_error_text(exc)}', file=sys.stderr)
+        return 2
+    # after rclpy.init, which (asked for no handlers of its own) resets them
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        node = SimulatorNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop and not node.finished.done():
+            executor.spin_once(timeout_sec=0.1)
+        if node.finished.done():
+            node.wait_for_acknowledgements()
+        executor.shutdown()
+    except ShipIdentError as exc:
+        print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+        rc = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return rc
 
 

@@ -3,8 +3,8 @@
     python observer.py OUT.json --count N [--clock] [--timeout S]
 
 Subscribes (reliable, keep-last 10000) to /ship/state, /ship/rudder, /ship/odom and /clock and
-records every message until ``N`` samples have arrived on each of the three ship topics (and on
-/clock with ``--clock``), or ``--timeout`` wall seconds have passed; then writes OUT.json and exits
+records every message until ``N`` samples have arrived on each of the three ship topics (and, with
+``--clock``, the /clock message of the last of them), or ``--timeout`` wall seconds have passed; then writes OUT.json and exits
 0 (1 on timeout, with what did arrive). It runs in a process of its own so that the test process
 never starts DDS. The simulator under test is started with ``wait_for_subscribers_s`` so that it
 starts publishing once these subscriptions are matched.
@@ -51,18 +51,25 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument('out')
     ap.add_argument('--count', type=int, required=True)
-    ap.add_argument('--clock', action='store_true', help='also wait for COUNT /clock messages')
+    ap.add_argument('--clock', action='store_true',
+                    help='also wait for the /clock message of the last state (keep-last: some may be dropped)')
     ap.add_argument('--timeout', type=float, default=20.0)
     args = ap.parse_args()
     rclpy.init()
     node = Observer()
-    topics = ['state', 'rudder', 'odom'] + (['clock'] if args.clock else [])
+    topics = ['state', 'rudder', 'odom']
+
+    def clock_done():
+        if not args.clock:
+            return True
+        st, ck = node.rec['state'], node.rec['clock']
+        return bool(st and ck) and ck[-1] == st[-1][:2]
     deadline = time.monotonic() + args.timeout
     complete = False
     try:
         while time.monotonic() < deadline:
             rclpy.spin_once(node, timeout_sec=0.05)
-            if all(len(node.rec[k]) >= args.count for k in topics):
+            if all(len(node.rec[k]) >= args.count for k in topics) and clock_done():
                 complete = True
                 break
         # anything already queued (a /clock not waited for, or messages beyond COUNT)

@@ -155,6 +155,21 @@ def test_bad_parameter_one_error_line_exit_2(colcon_install, ros_executable, tmp
         assert w in lines[0], lines[0]
 
 
+@pytest.mark.parametrize('ros_args, words', [
+    (['-p', 'duration_s'], ["'-p duration_s'"]),
+    (['--params-file', 'no/such/file.yaml'], ['no/such/file.yaml']),
+])
+def test_malformed_ros_arguments_exit_2(colcon_install, ros_executable, tmp_path, ros_args, words):
+    # rcl logs its own "[ERROR] ... Failed to parse global arguments" line too; ours says what was wrong
+    proc = _run_sim(ros_executable, colcon_install, tmp_path, *ros_args)
+    assert proc.returncode == 2, proc.stderr
+    assert 'Traceback' not in proc.stderr
+    ours = [ln for ln in proc.stderr.splitlines() if ln.startswith('simulator: error: invalid ROS arguments')]
+    assert len(ours) == 1, proc.stderr
+    for w in words:
+        assert w in ours[0]
+
+
 def _wait_for_line(proc, text, timeout):
     deadline = time.monotonic() + timeout
     seen = []
