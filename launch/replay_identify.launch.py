@@ -2,7 +2,8 @@
 
     ros2 launch ship_ident replay_identify.launch.py bag_path:=/path/to/bag [rate:=5.0] [loop:=false]
 
-The player republishes the bag's sensors and the estimated /ship/state, /ship/rudder and
+The player takes its parameters from config/player.yaml (bag_path, rate and loop from the
+arguments), the identifier from config/identifier.yaml. The player republishes the bag's sensors and the estimated /ship/state, /ship/rudder and
 /ship/odom (as the simulator does) and publishes /clock; the identifier (config/identifier.yaml)
 runs on that clock.
 """
@@ -23,7 +24,8 @@ def generate_launch_description():
         DeclareLaunchArgument('loop', default_value='false', choices=['true', 'false'],
                               description='replay the bag again and again'),
         Node(package='ship_ident', executable='player', name='player', output='screen',
-             parameters=[{'bag_path': LaunchConfiguration('bag_path'),
+             parameters=[PathJoinSubstitution([share, 'config', 'player.yaml']),
+                         {'bag_path': LaunchConfiguration('bag_path'),
                           'rate': ParameterValue(LaunchConfiguration('rate'), value_type=float),
                           'loop': ParameterValue(LaunchConfiguration('loop'), value_type=bool)}]),
         Node(package='ship_ident', executable='identifier', name='identifier', output='screen',

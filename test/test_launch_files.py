@@ -116,11 +116,10 @@ def test_launch_arguments_are_declared(launch_file):
             assert default in choices, f'{path.name}: default {default!r} of {name!r} is not a choice'
 
 
-def test_referenced_config_files_exist(launch_file):
-    path, tree = launch_file
-    declared = _arguments(tree)
+def _config_files(tree, subtree, declared, where):
+    """config file names referenced in ``subtree``: literals and one per value of a chosen argument."""
     files = set()
-    for n in ast.walk(tree):
+    for n in ast.walk(subtree):
         v = _const(n)
         if isinstance(v, str) and re.fullmatch(r'[\w.-]+\.yaml', v):
             files.add(v)
@@ -128,12 +127,31 @@ def test_referenced_config_files_exist(launch_file):
         # one file per value the argument may take
         if isinstance(n, ast.List) and len(n.elts) >= 2 and _const(n.elts[-1]) == '.yaml':
             arg = _launch_configuration_name(tree, n.elts[-2])
-            assert arg is not None, f'{path.name}: a config path ends in an unknown name'
+            assert arg is not None, f'{where}: a config path ends in an unknown name'
             default, choices = declared[arg]
-            assert choices, f'{path.name}: {arg!r} picks a config file but has no choices'
+            assert choices, f'{where}: {arg!r} picks a config file but has no choices'
             files.update(f'{c}.yaml' for c in set(choices) | {default})
-    for name in files:
+    return files
+
+
+def test_referenced_config_files_exist(launch_file):
+    path, tree = launch_file
+    for name in _config_files(tree, tree, _arguments(tree), path.name):
         assert (REPO / 'config' / name).is_file(), f'{path.name} references config/{name}, which is missing'
+
+
+def test_config_files_are_for_the_nodes_given_them(launch_file):
+    # a params file applies to the node named by its top-level key: it must be the Node's name
+    import yaml
+    path, tree = launch_file
+    declared = _arguments(tree)
+    for c in _calls(tree, 'Node'):
+        node_name = _const(_kw(c, 'name'))
+        assert node_name, f'{path.name}: every Node is given a name= (its params files key on it)'
+        params = _kw(c, 'parameters')
+        for name in _config_files(tree, params, declared, path.name) if params is not None else ():
+            keys = set(yaml.safe_load((REPO / 'config' / name).read_text()) or {})
+            assert node_name in keys or '/**' in keys, f'{path.name}: config/{name} is not for {node_name!r}'
 
 
 def _launch_configuration_name(tree, node):
