@@ -14,5 +14,5 @@ simulator:
     seed: 0                  # noise and random-maneuver seed
     real_time_factor: 1.0    # simulated seconds per wall second
     publish_clock: true      # publish /clock for use_sim_time consumers
-    wait_for_subscribers_s: 0.0   # wait up to this long for subscribers before the first sample
+    wait_for_subscribers_s: 0.0   # wait up to this long (wall s) for subscribers of the ship topics before the first sample
     log_period_s: 10.0       # simulated seconds between log lines (0 = quiet)

@@ -4,7 +4,6 @@ Uses the session-scoped ``colcon_install`` fixture of conftest.py (a real colcon
 this tree into a temporary workspace).
 """
 import os
-import signal
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -125,21 +124,17 @@ def test_simulator_bad_parameter_is_one_line_and_exit_2(colcon_install, ros_exec
     assert 'Traceback' not in proc.stderr
 
 
-@pytest.mark.parametrize('name', ['player', 'identifier', 'predictor'])
-def test_other_nodes_start(colcon_install, ros_executable, tmp_path, name):
-    # Their issues fill them in; until then they may say "not implemented yet" and exit. Either way
-    # the installed entry point must load and run its main(): no ImportError or other traceback.
-    # A real node runs until stopped: after a few seconds it is sent SIGINT and must stop cleanly.
-    proc = subprocess.Popen([str(ros_executable(name))], cwd=tmp_path, env=installed_env(colcon_install),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        out, err = proc.communicate(timeout=8)
-    except subprocess.TimeoutExpired:
-        proc.send_signal(signal.SIGINT)
-        try:
-            out, err = proc.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, err = proc.communicate()
-            pytest.fail(f'{name} did not stop on SIGINT')
-    assert 'Traceback' not in err, err
+@pytest.mark.parametrize('name, ros_args', [
+    ('player', []),                                  # bag_path is required
+    ('predictor', []),                               # model_path is required
+    ('identifier', ['-p', 'method:=nonsense']),
+])
+def test_other_nodes_start_and_refuse_bad_input(colcon_install, ros_executable, tmp_path, name, ros_args):
+    # The installed entry point loads, declares its parameters and answers a missing or bad one with
+    # one error line and exit status 2 (their own tests cover what they do when started right).
+    proc = _run([ros_executable(name), '--ros-args', *ros_args] if ros_args else [ros_executable(name)],
+                colcon_install, tmp_path, timeout=60)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert 'Traceback' not in proc.stderr, proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f'{name}: error: '), proc.stderr

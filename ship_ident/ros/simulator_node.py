@@ -35,8 +35,9 @@ more than one wall second behind (an overloaded machine), it says so once and co
 "now" instead of bursting. ``real_time_factor`` may be changed while running.
 
 Start and end. With ``wait_for_subscribers_s`` > 0 the node first waits (up to that many wall
-seconds, watching the subscriber counts, not sleeping blindly) until every one of its topics has a
-subscriber, so that a consumer started beside it sees the first sample. With ``duration_s`` > 0 it
+seconds, watching the subscriber counts, not sleeping blindly) until each of the three ship topics
+has a subscriber (/clock is not waited for), so that a consumer started beside it sees the first
+sample; past the limit it starts anyway with a warning. With ``duration_s`` > 0 it
 publishes the samples t = 0, dt, ... up to duration_s (``floor(duration_s * rate_hz) + 1`` of them, the
 rows ``simulate`` gives for that duration),
 waits until the matched reliable subscribers have acknowledged them (at most 2 s; nothing is
@@ -96,7 +97,7 @@ PARAMETERS = (
     params.ParamSpec('publish_clock', True, 'publish /clock (rosgraph_msgs/Clock) = the simulation time, for '
                      'use_sim_time in other nodes', read_only=True),
     params.ParamSpec('wait_for_subscribers_s', 0.0, 'before the first sample, wait up to this many wall '
-                     'seconds until every topic has a subscriber (0 = start at once)',
+                     'seconds until ship/state, ship/rudder and ship/odom each have a subscriber (0 = start at once)',
                      range=(0.0, 3600.0), read_only=True),
     params.ParamSpec('log_period_s', 10.0, 'simulated seconds between log lines of what is published '
                      '(0 = quiet)', range=(0.0, 1.0e7)),
@@ -136,6 +137,7 @@ class SimulatorNode(Node):
                           if p['publish_clock'] else None)
 
         self.published = 0              # samples published so far
+        self._last_t = 0.0              # t of the last sample published
         self.finished = Future()        # done when the last sample of duration_s is out
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self._wall0 = None              # monotonic time at which sample `self._k0` was due
@@ -157,7 +159,8 @@ class SimulatorNode(Node):
         return [pub for pub in (self.pub_state, self.pub_rudder, self.pub_odom, self.pub_clock) if pub]
 
     def _wait_for_subscribers(self):
-        ready = all(pub.get_subscription_count() > 0 for pub in self._sample_publishers())
+        # the three ship topics; /clock is optional (only use_sim_time consumers subscribe to it)
+        ready = all(pub.get_subscription_count() > 0 for pub in (self.pub_state, self.pub_rudder, self.pub_odom))
         if ready or time.monotonic() >= self._wait_deadline:
             if not ready:
                 self.get_logger().warning('no subscriber on every topic yet; starting anyway')
