@@ -99,7 +99,8 @@ class Hyperparameters:
     warmup: int = 500                    # online: transitions to fit the scaler and sigma_delta on
     scale_margin: float = 1.5            # online: MaxAbs scale widened by this factor at warm-up
     min_scale: Tuple[float, float, float, float] = (0.1, 0.01, 1e-3, 0.01)  # online floors (SI: m/s, m/s, rad/s, rad)
-    sigma_delta_floor: float = 1e-6      # sigma_delta floor (MaxAbs units)
+    sigma_delta_floor: float = 1e-6      # sigma_delta floor (MaxAbs units), offline
+    online_sigma_delta_floor: float = 1e-4  # online floor: a straight-course warm-up has ~0 change in v, r
     scale: Optional[Tuple[float, float, float, float]] = None   # fixed MaxAbs scale (SI), else fitted
     sigma_delta: Optional[Tuple[float, float, float]] = None    # fixed sigma_delta (MaxAbs units), else fitted
     log_every_s: float = 2.0             # fit(): callback period (wall-clock)
@@ -192,7 +193,8 @@ class PerDdpg(Method):
             if getattr(hp, k) not in ok:
                 raise MethodError(f'{self.name}: {k} must be one of {", ".join(ok)}, got {getattr(hp, k)!r}')
         positive = ('hidden', 'actor_hidden_layers', 'buffer_size', 'batch_size', 'lr_actor', 'lr_critic',
-                    'budget_s', 'schedule_steps', 'warmup', 'scale_margin', 'sigma_delta_floor', 'log_every_s')
+                    'budget_s', 'schedule_steps', 'warmup', 'scale_margin', 'sigma_delta_floor',
+                    'online_sigma_delta_floor', 'log_every_s')
         for k in positive:
             v = getattr(hp, k)
             if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
@@ -262,11 +264,12 @@ class PerDdpg(Method):
                 self.scaler = MaxAbsScaler().fit(S)
             except ScalerError as exc:
                 raise MethodError(f'{self.name}: {exc}') from None
-            if online:
-                self.scaler.scale = np.maximum(self.scaler.scale * hp.scale_margin, np.asarray(hp.min_scale))
+            if online:   # (an all-zero column gets its floor, not the scaler's 1)
+                self.scaler.scale = np.maximum(np.max(np.abs(S), axis=0) * hp.scale_margin, np.asarray(hp.min_scale))
         if hp.sigma_delta is None:
             d = self.scaler.transform(S_next[:, :ACTION_DIM]) - self.scaler.transform(S[:, :ACTION_DIM])
-            self.sigma_delta = np.maximum(np.sqrt(np.mean(d ** 2, axis=0)), hp.sigma_delta_floor)
+            floor = hp.online_sigma_delta_floor if online else hp.sigma_delta_floor
+            self.sigma_delta = np.maximum(np.sqrt(np.mean(d ** 2, axis=0)), floor)
         self._out_scale = self.scaler.scale[:ACTION_DIM].copy()
 
     def _make_buffer(self) -> None:

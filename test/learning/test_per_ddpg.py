@@ -215,6 +215,7 @@ def test_online_warmup_freezes_the_scaler():
     # the warm-up scale is the MaxAbs of the first 200 transitions widened by the margin (or a floor)
     assert np.allclose(scale, np.maximum(np.abs(S[:200]).max(0) * 1.5, m.hp.min_scale))
     assert len(m.buffer) == 200
+    assert np.all(sd >= m.hp.online_sigma_delta_floor)
     stats = m.update(4)
     assert stats['updated'] == 4 and stats['steps'] == 4 and np.isfinite(stats['critic_loss'])
     assert {'critic_loss', 'mean_reward', 'lr_actor', 'lr_critic'} <= set(stats)
@@ -228,6 +229,19 @@ def test_online_warmup_freezes_the_scaler():
         m.observe(S[0][:3], Sn[0])
     with pytest.raises(MethodError, match='NaN'):
         m.observe(np.full(4, np.nan), Sn[0])
+
+
+def test_online_warmup_on_a_straight_course_stays_finite():
+    # nothing changes during the warm-up: the scale and sigma_delta floors keep the codes bounded
+    m = make_method('per-ddpg', seed=0, warmup=50)
+    s = np.array([5.0, 0.0, 0.0, 0.0])
+    for _ in range(200):
+        m.observe(s, s)
+    assert np.allclose(m.scaler.scale, [7.5, 0.01, 1e-3, 0.01])
+    assert np.allclose(m.sigma_delta, m.hp.online_sigma_delta_floor)
+    m.update(3)
+    m.observe(np.array([5.0, 0.1, 0.002, 0.2]), np.array([4.99, 0.11, 0.0025, 0.2]))
+    assert np.all(np.isfinite(m.predict(np.array([5.0, 0.1, 0.002, 0.2]))))
 
 
 def test_online_faithful_stores_noisy_actions():
