@@ -211,14 +211,89 @@ def run_config(name, node_args, rtf, seconds, tmp, wait_key=None, lead_s=0.0):
     return res
 
 
+def _baseline_probe(seconds):
+    from ship_ident.maneuvers import simulate
+    from ship_ident.online import OnlineConfig, OnlineIdentifier
+    tr = simulate('mariner', 'zigzag', 20.0, rate_hz=10.0, duration_s=700)
+    ident = OnlineIdentifier(OnlineConfig(dt=0.1, warmup_samples=200, method='rls', agent=''))
+    lat, t0 = [], time.perf_counter()
+    for i in range(int(seconds * 100)):
+        due = t0 + i * 0.01
+        now = time.perf_counter()
+        if due > now:
+            time.sleep(due - now)
+        j = i % len(tr)
+        ident.on_rudder(tr.delta[j])
+        ident.on_state(1.0 + i * 0.1, tr.u[j], tr.v[j], tr.r[j], defer_learning=True)
+        lat.append(max(0.0, time.perf_counter() - due))
+        ident.learn_pending()
+    a = np.asarray(lat) * 1e3
+    return {'p50_ms': float(np.percentile(a, 50)), 'p99_ms': float(np.percentile(a, 99)),
+            'max_ms': float(a.max()), 'updates_per_s': 0.0, 'n': int(a.size)}
+
+
+def gil_probe(mode, seconds, switch_interval=None):
+    """The GIL in isolation, without DDS: a 100 Hz loop (the identifier core's on_state, as the node's
+    subscription callback would run it) while the agent trains in a ``mode`` worker; returns the
+    percentiles (ms) of the lateness from each tick to the end of its on_state."""
+    from ship_ident.maneuvers import simulate
+    from ship_ident.online import OnlineConfig, OnlineIdentifier
+    old = sys.getswitchinterval()
+    if switch_interval:
+        sys.setswitchinterval(switch_interval)
+    tr = simulate('mariner', 'zigzag', 20.0, rate_hz=10.0, duration_s=700)
+    ident = OnlineIdentifier(OnlineConfig(dt=0.1, warmup_samples=200, method='per-ddpg', trainer_mode=mode))
+    try:
+        lat, k, i = [], 0, 0
+        t0 = time.perf_counter()
+        # first feed the warm-up so that the worker trains during the whole measurement
+        while time.perf_counter() - t0 < seconds + 5.0:
+            due = t0 + k * 0.01
+            k += 1
+            now = time.perf_counter()
+            if due > now:
+                time.sleep(due - now)
+            j = i % len(tr)
+            ident.on_rudder(tr.delta[j])
+            ident.on_state(1.0 + i * 0.1, tr.u[j], tr.v[j], tr.r[j], defer_learning=True)
+            done = time.perf_counter()
+            ident.learn_pending()
+            if i % 20 == 0:
+                ident.poll_trainer()
+                ident.apply_agent_weights()
+            i += 1
+            if done - t0 > 5.0:                      # after the start-up of the worker
+                lat.append(max(0.0, done - due))
+        ups = ident.agent_stats.get('updates_per_s', 0.0)
+    finally:
+        ident.close()
+        sys.setswitchinterval(old)
+    a = np.asarray(lat) * 1e3
+    return {'p50_ms': float(np.percentile(a, 50)), 'p99_ms': float(np.percentile(a, 99)),
+            'max_ms': float(a.max()), 'updates_per_s': float(ups or 0.0), 'n': int(a.size)}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--relay', action='store_true', help=argparse.SUPPRESS)
     ap.add_argument('--seconds', type=float, default=30.0, help='measured wall seconds per configuration')
     ap.add_argument('--quick', action='store_true', help='only the identifier (process) at 100 Hz')
+    ap.add_argument('--gil-only', action='store_true', help='only the in-process GIL probe')
     args = ap.parse_args()
     if args.relay:
         relay_main()
+        return 0
+    print('GIL probe (no DDS): a 100 Hz loop running the identifier core, lateness from each tick to the end '
+          'of its on_state, while PER-DDPG trains in a worker', flush=True)
+    for label, mode, si in (('no worker (agent none)', None, None), ('worker process', 'process', None),
+                            ('worker thread', 'thread', None), ('worker thread, switch interval 0.5 ms', 'thread', 5e-4)):
+        if mode is None:
+            r = _baseline_probe(args.seconds)
+        else:
+            r = gil_probe(mode, args.seconds, si)
+        print(f'  {label:<40} p50 {r["p50_ms"]:6.3f} ms  p99 {r["p99_ms"]:7.3f} ms  max {r["max_ms"]:7.2f} ms  '
+              f'agent updates/s {r["updates_per_s"]:5.0f}  (n {r["n"]})', flush=True)
+    if args.gil_only:
         return 0
     tmp = tempfile.mkdtemp(prefix='ship_ident_latency_')
     # a model for the predictor: trained offline on a simulated zigzag (the served model's method

@@ -40,16 +40,21 @@ def _stop(proc, sig=signal.SIGINT, timeout=30.0):
     return proc.returncode, out, err
 
 
-def _run(ros_executable, install, tmp, name, model_path, until, timeout, sim_s=400.0, extra=()):
+def _run(ros_executable, install, tmp, name, model_path, until, timeout, sim_s=400.0, extra=(), sim_time=False,
+         services=()):
     """observer + identifier + simulator; returns (observed dict, identifier (rc, out, err))."""
     out = tmp / f'{name}.json'
     obs = _start([sys.executable, HERE / 'observer_identifier.py', out, '--timeout', timeout,
-                  '--min-states', 50] + sum([['--until', u] for u in until], []), tmp, ros_env())
+                  '--min-states', 50] + sum([['--until', u] for u in until], [])
+                 + sum([['--service', s] for s in services], []), tmp, ros_env())
+    if sim_time:       # the identifier on the simulator's /clock
+        extra = list(extra) + ['-p', 'use_sim_time:=true']
     ident = _start([ros_executable('identifier'), '--ros-args', '-p', 'method:=rls',
                     '-p', f'warmup_samples:={WARMUP}', '-p', f'model_path:={model_path}',
                     '-p', 'save_period_s:=5.0'] + list(extra), tmp, installed_env(install))
     sim = _start([ros_executable('simulator'), '--ros-args', '-p', 'real_time_factor:=10.0',
-                  '-p', f'duration_s:={sim_s}', '-p', 'wait_for_subscribers_s:=20.0', '-p', 'publish_clock:=false',
+                  '-p', f'duration_s:={sim_s}', '-p', 'wait_for_subscribers_s:=20.0',
+                  '-p', f'publish_clock:={"true" if sim_time else "false"}',
                   '-p', 'log_period_s:=0.0'], tmp, installed_env(install))
     try:
         o_out, o_err = obs.communicate(timeout=timeout + 30)
@@ -95,7 +100,8 @@ def first_run(ros_executable, colcon_install, tmp_path_factory):
     model = tmp / 'model'
     until = [f'transitions>{WARMUP + 600}', 'rls.rmse.mean_norm<persistence.rmse.mean_norm',
              'per-ddpg.rmse.mean_norm<persistence.rmse.mean_norm', 'saves>0']
-    rec, ident = _run(ros_executable, colcon_install, tmp, 'first', model, until, timeout=90.0)
+    rec, ident = _run(ros_executable, colcon_install, tmp, 'first', model, until, timeout=90.0,
+                      services=['/identifier/save'])
     return tmp, model, rec, ident
 
 
@@ -115,6 +121,12 @@ def test_predictions_for_every_state_after_warmup(first_run):
     after = [s for s in states if first <= s <= last]
     covered = sum(1 for s in after if s + dt_ns in preds)
     assert covered >= 0.95 * len(after), (covered, len(after))
+
+
+def test_save_service(first_run):
+    tmp, model, rec, _ = first_run
+    r = rec['services']['/identifier/save']
+    assert r['success'] and r['message'].startswith('ok: saved'), r
 
 
 def test_window_rmse_below_persistence(first_run):
@@ -144,7 +156,7 @@ def test_resume_predicts_as_well_as_before_the_stop(first_run, ros_executable, c
     before = _skill(_errors(states, preds, int(round(DT * 1e9)))[-100:])
 
     rec2, (rc2, out2, err2) = _run(ros_executable, colcon_install, tmp, 'second', model,
-                                   ['published>150'], timeout=60.0, sim_s=100.0)
+                                   ['published>150'], timeout=60.0, sim_s=100.0, sim_time=True)
     assert rc2 == 0, err2[-3000:]
     assert 'resumed from' in err2 + out2
     states2, preds2 = _pairs(rec2)
@@ -168,3 +180,23 @@ def test_report_figures(first_run, capsys):
               f'window skill rls {float(d["rls.skill"]):.4f}, per-ddpg {float(d["per-ddpg.skill"]):.4f}; '
               f'{float(d["updates_per_s"]):.0f} updates/s; latency p50 {d.get("latency_p50_ms")} ms, '
               f'p99 {d.get("latency_p99_ms")} ms')
+
+
+@pytest.mark.parametrize('bad', ['method:=lstm', 'warmup_samples:=-5', 'hyperparameters:=[1,2]',
+                                 'hyperparameters:=\'{"no_such_hp": 1}\''])
+def test_bad_parameter_is_one_error_line_and_exit_2(bad, ros_executable, colcon_install, tmp_path):
+    p = subprocess.run([str(ros_executable('identifier')), '--ros-args', '-p', bad], cwd=tmp_path,
+                       env=installed_env(colcon_install), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2, p.stderr
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith('identifier: error:'), p.stderr
+
+
+def test_corrupt_model_path_is_refused_not_overwritten(ros_executable, colcon_install, tmp_path):
+    d = tmp_path / 'model'
+    d.mkdir()
+    (d / 'metadata.json').write_text('{garbage')
+    p = subprocess.run([str(ros_executable('identifier')), '--ros-args', '-p', f'model_path:={d}'], cwd=tmp_path,
+                       env=installed_env(colcon_install), capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and 'cannot resume from' in p.stderr, p.stderr
+    assert (d / 'metadata.json').read_text() == '{garbage'
