@@ -57,7 +57,6 @@ setup(
     maintainer_email='ship-ident@example.com',
     description='Online identification of 3-DOF ship dynamics (improved PER-DDPG) for ROS 2 Jazzy',
     license='Apache-2.0',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'simulator = ship_ident.ros.simulator_node:main',
