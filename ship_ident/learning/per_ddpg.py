@@ -37,7 +37,7 @@ import copy
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
@@ -77,7 +77,7 @@ class Hyperparameters:
     ou_theta: float = 0.15               # Lillicrap: theta = 0.15
     noise_sigma: float = 0.2             # Lillicrap: sigma = 0.2 (OU); std of the Gaussian otherwise
     noise_final_fraction: float = 1.0    # noise std at the end of the schedule / at the start (1: constant)
-    # --- PER, proportional variant: Schaul et al. 2016, section 4 / Table 3 ----------------------
+    # --- PER, proportional variant: Schaul et al. 2016, section 4 (their Atari values) ----------
     per: bool = True
     per_alpha: float = 0.6               # proportional variant: alpha = 0.6
     per_beta0: float = 0.4               # proportional variant: beta0 = 0.4, annealed linearly to 1
