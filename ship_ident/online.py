@@ -499,6 +499,10 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
         if in_process:
             import signal
             signal.signal(signal.SIGINT, signal.SIG_IGN)    # the parent decides when we stop
+            # Never wait at exit for undelivered messages: with the parent gone (SIGKILL) nobody reads
+            # the pipe, and multiprocessing's exit handler would join the feeder thread forever
+            # (observed: orphaned workers blocked in pipe_write after a fault test killed the node).
+            out_q.cancel_join_thread()
         try:
             import torch
             torch.set_num_threads(max(1, int(torch_threads)))
@@ -678,6 +682,12 @@ class Trainer:
             self._worker = threading.Thread(target=_trainer_loop, args=(self._cmd, self._out) + args,
                                             name=f'trainer-{method_name}', daemon=True)
         self._worker.start()
+        self._lock = threading.Lock()
+        self._latest = None
+        self._replies: queue.Queue = queue.Queue()
+        self._closing = False
+        self._receiver = threading.Thread(target=self._receive, name=f'trainer-receiver-{method_name}', daemon=True)
+        self._receiver.start()
 
     @property
     def alive(self) -> bool:
@@ -701,24 +711,57 @@ class Trainer:
         except queue.Full:
             self.dropped_rows += len(rows)
 
-    def poll(self):
-        """Latest ``(config, tensors, stats)`` the worker synced, or None; records worker errors."""
-        latest = None
-        while True:
+    # Everything the worker sends is read by one receiver thread, blocked in the queue's read (which
+    # releases the GIL). Reading in the caller's thread was measured to stall it for up to 2 s: a
+    # non-blocking get returns as soon as the first bytes of a 0.5 MB weight message are there and
+    # then blocks until the worker, busy training, has written the rest through its pipe.
+    def _receive(self):
+        while not self._closing:
             try:
-                msg = self._out.get_nowait()
+                msg = self._out.get(timeout=0.2)
             except queue.Empty:
-                break
-            except (EOFError, OSError):
-                break
-            if msg[0] == 'state' and msg[2] is not None:
-                latest = msg
-            elif msg[0] == 'error':
+                if not self._worker.is_alive():
+                    try:
+                        msg = self._out.get_nowait()
+                    except Exception:
+                        return
+                else:
+                    continue
+            except (EOFError, OSError, ValueError):
+                return
+            kind = msg[0]
+            if kind == 'state':
+                if msg[4]:
+                    self.last_stats = msg[4]
+                if msg[1] == 'sync':
+                    self._replies.put(msg)
+                elif msg[2] is not None:
+                    with self._lock:
+                        self._latest = msg
+            elif kind == 'error':
                 self.error = msg[1]
+                self._replies.put(msg)
+            elif kind == 'reset_done':
+                self._replies.put(msg)
+
+    def poll(self):
+        """Latest ``(config, tensors, stats)`` the worker synced since the last call, or None (never
+        blocks: a receiver thread collects them)."""
+        with self._lock:
+            latest, self._latest = self._latest, None
         if latest is None:
             return None
-        self.last_stats = latest[4]
         return latest[2], latest[3], latest[4]
+
+    def _reply(self, kinds, deadline):
+        while time.monotonic() < deadline:
+            try:
+                msg = self._replies.get(timeout=max(0.01, deadline - time.monotonic()))
+            except queue.Empty:
+                return None
+            if msg[0] in kinds:
+                return msg
+        return None
 
     def request_state(self, timeout: float = 10.0):
         """Ask for the current weights now and wait for them (for a save); None on timeout."""
@@ -727,36 +770,20 @@ class Trainer:
             self._cmd.put(('sync',), timeout=timeout)
         except queue.Full:
             return None
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                msg = self._out.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                break
-            if msg[0] == 'state':
-                self.last_stats = msg[4]
-                if msg[1] == 'sync':
-                    return None if msg[2] is None else (msg[2], msg[3], msg[4])
-            elif msg[0] == 'error':
-                self.error = msg[1]
-                return None
-        return None
+        msg = self._reply(('state', 'error'), time.monotonic() + timeout)
+        if msg is None or msg[0] == 'error' or msg[2] is None:
+            return None
+        return msg[2], msg[3], msg[4]
 
     def reset(self, timeout: float = 10.0) -> bool:
         self._rows = []
+        with self._lock:
+            self._latest = None
         try:
             self._cmd.put(('reset',), timeout=timeout)
         except queue.Full:
             return False
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            try:
-                msg = self._out.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                break
-            if msg[0] == 'reset_done':
-                return True
-        return False
+        return self._reply(('reset_done',), time.monotonic() + timeout) is not None
 
     def stop(self, timeout: float = 5.0) -> None:
         try:
@@ -764,6 +791,8 @@ class Trainer:
         except Exception:
             pass
         self._worker.join(timeout)
+        self._closing = True
+        self._receiver.join(2.0)
         if self.mode == 'process' and self._worker.is_alive():
             self._worker.terminate()
             self._worker.join(1.0)

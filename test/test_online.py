@@ -336,3 +336,51 @@ def test_demo_command_runs_and_writes_its_outputs(agent, tmp_path):
     assert (out / 'rls' / 'metadata.json').is_file()
     if agent == 'per-ddpg':
         assert 'per-ddpg' in summary['window'] and (out / 'per-ddpg' / 'weights.safetensors').is_file()
+
+
+_ORPHAN_CHILD = r'''
+import sys, time
+import numpy as np
+from ship_ident.online import Trainer
+if __name__ == '__main__':
+    tr = Trainer('per-ddpg', warmup=50, sync_period_s=0.05, hyperparameters={'warmup': 50})
+    rng = np.random.default_rng(0)
+    for i in range(400):
+        s = np.array([8, 0.1, 0.001, 0.1]) + rng.normal(size=4) * 0.01
+        tr.submit(s, s)
+    tr.flush()
+    print(tr.pid, flush=True)
+    time.sleep(60)
+'''
+
+
+def test_worker_exits_when_its_parent_is_killed(tmp_path):
+    """SIGKILL of the node must not leave its training worker behind (even with weights it could not
+    deliver blocking its pipe)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    script = tmp_path / 'child.py'
+    script.write_text(_ORPHAN_CHILD)
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        wpid = int(p.stdout.readline())
+        time.sleep(5.0)                      # the worker trains and fills the pipe with weight syncs
+    finally:
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()
+
+    def alive():
+        try:
+            with open(f'/proc/{wpid}/stat') as f:
+                return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+        except OSError:
+            return False
+    deadline = time.monotonic() + 10.0
+    while alive() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    gone = not alive()
+    if not gone:
+        os.kill(wpid, signal.SIGKILL)
+    assert gone, 'the training worker outlived its parent'
