@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from conftest import installed_env, ros_env
+from ros_testing import installed_env, ros_env
 
 HERE = Path(__file__).resolve().parent
 DT = 0.1
