@@ -359,72 +359,90 @@ class TransitionFormer:
 # window metrics
 # =============================================================================================
 class WindowMetrics:
-    """Sliding window of one-step errors of several predictors on the same transitions.
+    """Sliding window of the last ``size`` transitions and each predictor's one-step error on them.
 
-    ``add(actual_prev, actual_next, predictions)``: ``predictions`` maps a name to the predicted
-    next [u, v, r] made at ``actual_prev`` (or None if that predictor had none); persistence is
-    always included (name ``persistence``). Only transitions where every listed predictor has a
-    prediction are comparable; each predictor's window keeps its own rows.
+    ``add(s_prev, s_next, predictions)``: ``predictions`` maps a name to the next [u, v, r] predicted
+    at ``s_prev`` (None: that predictor had none); persistence (``s_prev`` itself) is always added.
+    Each predictor is judged on the rows of the window where it predicted. Fixed-size NumPy rings:
+    O(1) per transition, no Python objects per row, bounded memory.
     """
 
     def __init__(self, size: int = 600):
         if size < 2:
             raise OnlineError(f'diagnostics window must hold >= 2 transitions, got {size}')
         self.size = int(size)
-        self._next: deque = deque(maxlen=self.size)      # actual s_t+1 [u, v, r]
-        self._incr: deque = deque(maxlen=self.size)      # actual increment
-        self._err: Dict[str, deque] = {}
-        self._err_rows: Dict[str, deque] = {}            # (next, incr) rows the predictor was judged on
+        self._y = np.zeros((self.size, 3))        # actual s_t+1 [u, v, r]
+        self._incr = np.zeros((self.size, 3))     # actual increment
+        self._err: Dict[str, np.ndarray] = {}     # name -> (size, 3) errors, NaN where it did not predict
+        self._i = 0
+        self._n = 0
         self.n_added = 0
 
     def reset(self) -> None:
         self.__init__(self.size)
 
     def add(self, s_prev: np.ndarray, s_next: np.ndarray, predictions: Dict[str, Optional[np.ndarray]]):
-        y = np.asarray(s_next[:3], dtype=float)
-        incr = y - np.asarray(s_prev[:3], dtype=float)
-        self.n_added += 1
-        self._next.append(y)
-        self._incr.append(incr)
-        preds = dict(predictions)
-        preds['persistence'] = np.asarray(s_prev[:3], dtype=float)
-        for name, p in preds.items():
+        i = self._i
+        y = self._y[i]
+        y[:] = s_next[:3]
+        self._incr[i] = y - s_prev[:3]
+        seen = set()
+        for name, p in predictions.items():
             if p is None:
                 continue
-            if name not in self._err:
-                self._err[name] = deque(maxlen=self.size)
-                self._err_rows[name] = deque(maxlen=self.size)
-            self._err[name].append(np.asarray(p, dtype=float) - y)
-            self._err_rows[name].append((y, incr))
+            e = self._err.get(name)
+            if e is None:
+                e = self._err[name] = np.full((self.size, 3), np.nan)
+            e[i] = p - y
+            seen.add(name)
+        e = self._err.get('persistence')
+        if e is None:
+            e = self._err['persistence'] = np.full((self.size, 3), np.nan)
+        e[i] = -self._incr[i]
+        seen.add('persistence')
+        for name, e in self._err.items():
+            if name not in seen:
+                e[i] = np.nan
+        self._i = (i + 1) % self.size
+        self._n = min(self._n + 1, self.size)
+        self.n_added += 1
 
     def names(self) -> List[str]:
-        return list(self._err)
+        return [n for n in self._err if self.count(n) > 0]
+
+    def _rows(self, name):
+        e = self._err.get(name)
+        if e is None:
+            return None
+        e = e[:self._n]
+        ok = ~np.isnan(e[:, 0])
+        return ok, e
 
     def count(self, name: str) -> int:
-        return len(self._err.get(name, ()))
+        r = self._rows(name)
+        return 0 if r is None else int(np.count_nonzero(r[0]))
 
     def rmse(self, name: str) -> Optional[np.ndarray]:
         """Window RMSE per DOF (SI), or None when the predictor has fewer than 2 rows."""
-        e = self._err.get(name)
-        if e is None or len(e) < 2:
+        r = self._rows(name)
+        if r is None or np.count_nonzero(r[0]) < 2:
             return None
-        a = np.asarray(e)
+        a = r[1][r[0]]
         return np.sqrt(np.mean(a * a, axis=0))
 
     def metrics(self, name: str, scale: Optional[np.ndarray] = None) -> Optional[dict]:
         """RMSE per DOF (SI), its mean in normalised units (``scale`` = MaxAbs of u, v, r), the skill
         against persistence on the same rows, R² of the next state and of the increment per DOF."""
-        e = self._err.get(name)
-        if e is None or len(e) < 2:
+        r = self._rows(name)
+        if r is None or np.count_nonzero(r[0]) < 2:
             return None
-        err = np.asarray(e)
-        rows = self._err_rows[name]
-        y = np.asarray([r[0] for r in rows])
-        incr = np.asarray([r[1] for r in rows])
+        ok, e = r
+        err = e[ok]
+        y = self._y[:self._n][ok]
+        incr = self._incr[:self._n][ok]
         sse = np.sum(err * err, axis=0)
         rmse = np.sqrt(sse / err.shape[0])
-        # persistence on exactly these rows: its error is -incr
-        p_rmse = np.sqrt(np.mean(incr * incr, axis=0))
+        p_rmse = np.sqrt(np.mean(incr * incr, axis=0))      # persistence on exactly these rows
         sst = np.sum((y - y.mean(axis=0)) ** 2, axis=0)
         sst_i = np.sum((incr - incr.mean(axis=0)) ** 2, axis=0)
         with np.errstate(divide='ignore', invalid='ignore'):
@@ -503,6 +521,10 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
             # the pipe, and multiprocessing's exit handler would join the feeder thread forever
             # (observed: orphaned workers blocked in pipe_write after a fault test killed the node).
             out_q.cancel_join_thread()
+            try:
+                os.nice(10)      # background work: the node's callbacks win any contention for a core
+            except OSError:
+                pass
         try:
             import torch
             torch.set_num_threads(max(1, int(torch_threads)))
