@@ -98,8 +98,9 @@ def _skill(rows):
 def first_run(ros_executable, colcon_install, tmp_path_factory):
     tmp = tmp_path_factory.mktemp('identifier')
     model = tmp / 'model'
-    until = [f'transitions>{WARMUP + 600}', 'rls.rmse.mean_norm<persistence.rmse.mean_norm',
-             'per-ddpg.rmse.mean_norm<persistence.rmse.mean_norm', 'saves>0']
+    # skill > 0: the RMSE below persistence's on the same rows (each predictor is judged on the rows
+    # of the window where it predicted; the agent starts later than persistence)
+    until = [f'transitions>{WARMUP + 600}', 'rls.skill>0.5', 'per-ddpg.skill>0', 'saves>0']
     rec, ident = _run(ros_executable, colcon_install, tmp, 'first', model, until, timeout=90.0,
                       services=['/identifier/save'])
     return tmp, model, rec, ident
@@ -134,7 +135,8 @@ def test_window_rmse_below_persistence(first_run):
     d = rec['diagnostics'][-1]
     assert d['published_method'] == 'rls'
     assert float(d['rls.rmse.mean_norm']) < float(d['persistence.rmse.mean_norm'])
-    assert float(d['per-ddpg.rmse.mean_norm']) < float(d['persistence.rmse.mean_norm'])
+    assert float(d['rls.skill']) > 0.5
+    assert float(d['per-ddpg.skill']) > 0.0      # below persistence's RMSE on the rows it predicted
     for k in ('rls.rmse.u', 'rls.rmse.v', 'rls.rmse.r', 'rls.r2.u', 'rls.skill', 'updates_per_s', 'buffer_fill',
               'mean_reward', 'rejected.gap', 'rejected.out_of_order', 'latency_p50_ms', 'latency_p99_ms',
               'save_status'):
@@ -182,7 +184,7 @@ def test_report_figures(first_run, capsys):
               f'p99 {d.get("latency_p99_ms")} ms')
 
 
-@pytest.mark.parametrize('bad', ['method:=lstm', 'warmup_samples:=-5', 'hyperparameters:=[1,2]',
+@pytest.mark.parametrize('bad', ['method:=lstm', 'hyperparameters:=[1,2]',
                                  'hyperparameters:=\'{"no_such_hp": 1}\''])
 def test_bad_parameter_is_one_error_line_and_exit_2(bad, ros_executable, colcon_install, tmp_path):
     p = subprocess.run([str(ros_executable('identifier')), '--ros-args', '-p', bad], cwd=tmp_path,

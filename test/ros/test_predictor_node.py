@@ -31,7 +31,7 @@ def trained(ros_executable, colcon_install, tmp_path_factory):
     tmp = tmp_path_factory.mktemp('predictor')
     csv, model, pred = tmp / 'zz.csv', tmp / 'model', tmp / 'pred.csv'
     _cli(ros_executable, colcon_install, 'simulate', '--duration', 120, '--out', csv)
-    _cli(ros_executable, colcon_install, 'train', '--data', csv, '--method', 'per-ddpg', '--budget-s', 6,
+    _cli(ros_executable, colcon_install, 'train', '--data', csv, '--method', 'per-ddpg', '--budget-s', 3,
          '--ship', 'mariner', '--quiet', '--out', model)
     _cli(ros_executable, colcon_install, 'evaluate', '--model', model, '--data', csv, '--from-fraction', 0.714,
          '--no-free-run', '--predictions', pred)
