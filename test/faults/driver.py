@@ -543,6 +543,11 @@ class Runner:
                 r['rmse'] = e.tolist()
                 r['persistence_rmse'] = pe.tolist()
                 r['skill'] = float(1.0 - np.mean(e / np.where(pe > 0, pe, np.nan)))
+            if b['err']:
+                ratio = np.abs(np.asarray(b['err'])) / np.maximum(np.sqrt(np.mean(np.square(b['pers']), axis=0)), 1e-12)
+                worst = int(np.argmax(ratio.max(axis=1)))
+                r['worst'] = {'index': worst, 'err': list(map(float, b['err'][worst])),
+                              'err_over_persistence_rmse': float(ratio.max())}
             if len(b['err']) >= 10:      # without the first 5 (the transient after a fault)
                 e = np.sqrt(np.mean(np.square(b['err'][5:]), axis=0))
                 pe = np.sqrt(np.mean(np.square(b['pers'][5:]), axis=0))

@@ -33,6 +33,8 @@ class Proc:
         self.p = subprocess.Popen(self.args, cwd=str(cwd), env=env, stdout=self._f, stderr=subprocess.STDOUT,
                                   text=True, preexec_fn=preexec_fn)
         self.pid = self.p.pid
+        self.kids = set()
+        _STARTED.append(self)
 
     def alive(self):
         return self.p.poll() is None
@@ -46,8 +48,10 @@ class Proc:
             return ''
 
     def stop(self, sig=signal.SIGINT, timeout=30.0):
-        """Send ``sig`` (if still running), wait; SIGKILL after ``timeout``. Returns the exit status."""
+        """Send ``sig`` (if still running), wait; SIGKILL after ``timeout``. Returns the exit status.
+        The children it had (the identifier's training worker) are remembered for :meth:`cleanup`."""
         if self.p.poll() is None:
+            self.kids.update(children(self.pid))
             try:
                 self.p.send_signal(sig)
             except ProcessLookupError:
@@ -62,6 +66,27 @@ class Proc:
 
     def kill(self):
         return self.stop(signal.SIGKILL, 10.0)
+
+    def cleanup(self):
+        """Kill the process and whatever of its children outlived it (after the checks on them)."""
+        if self.alive():
+            self.kill()
+        for k in self.kids:
+            if pid_alive(k):
+                try:
+                    os.kill(k, signal.SIGKILL)
+                except OSError:
+                    pass
+
+
+_STARTED = []
+
+
+def cleanup_all():
+    """Kill every process this test process started (and their leftover children)."""
+    for p in _STARTED:
+        p.cleanup()
+    _STARTED.clear()
 
 
 def children(pid):

@@ -75,12 +75,26 @@ PLAN = [
     dict(name='final_100hz', kind='good', n=1500, rate_hz=100),
 ]
 PHASE = {p['name']: i for i, p in enumerate(PLAN)}
+SETTLE = {'future_stamps': 'settle_future', 'invalid_nanosec': 'settle_nanosec'}
 
 
-def _identifier(ros_executable, install, tmp, name, params=(), preexec_fn=None):
+def _dom_env(domain):
+    # the SIGKILL test: its own domain, DDS over UDP only (no shared-memory transport to wedge)
+    return {'ROS_DOMAIN_ID': domain, 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'} if domain else {}
+
+
+def _identifier(ros_executable, install, tmp, name, params=(), preexec_fn=None, domain=None):
     args = [ros_executable('identifier'), '--ros-args', '-p', 'method:=rls', '-p', f'dt:={DT}',
             '-p', f'warmup_samples:={WARMUP}'] + [a for kv in params for a in ('-p', kv)]
-    return Proc(args, tmp, installed_env(install), tmp / f'{name}.log', preexec_fn=preexec_fn)
+    env = installed_env(install, **_dom_env(domain))
+    return Proc(args, tmp, env, tmp / f'{name}.log', preexec_fn=preexec_fn)
+
+
+def _other_domain():
+    """A DDS domain for the SIGKILL test alone: a participant killed at a random moment can leave
+    Fast DDS shared-memory state behind that makes a later participant of the same domain hang at
+    start-up (seen twice in this suite); it must not take the other tests with it."""
+    return str((int(os.environ['ROS_DOMAIN_ID']) + 100) % 200 + 21)
 
 
 # =============================================================================================
@@ -154,7 +168,7 @@ def test_impossible_stamps_rejected_without_losing_good_data(stream, name):
     states around it must still be paired."""
     res, _ = stream
     ph, before, _ = _phase(res, name)
-    settle, _, after = _phase(res, 'settle_' + name.split('_')[-1])     # the phase after it
+    settle, _, after = _phase(res, SETTLE[name])     # the phase after it
     got = deltas(before, after)
     n_bad = sum(ph['expect'].values())
     n_good = ph['sent']['good_state'] + settle['sent']['good_state']
@@ -329,18 +343,20 @@ def test_rejections_are_logged_with_throttling(stream):
 # =============================================================================================
 # faults: kills, signals, disks
 # =============================================================================================
-def _sim(ros_executable, install, tmp, name, rtf=10.0):
+def _sim(ros_executable, install, tmp, name, rtf=10.0, domain=None):
+    env = installed_env(install, **_dom_env(domain))
     return Proc([ros_executable('simulator'), '--ros-args', '-p', f'real_time_factor:={rtf}',
                  '-p', 'publish_clock:=false', '-p', 'log_period_s:=0.0'],
-                tmp, installed_env(install), tmp / f'{name}.log')
+                tmp, env, tmp / f'{name}.log')
 
 
-def _observe(tmp, name, until, timeout=60.0, extra=()):
+def _observe(tmp, name, until, timeout=60.0, extra=(), domain=None):
     """test/ros/observer_identifier.py (reused): until the diagnostics conditions hold."""
     out = tmp / f'{name}.json'
     p = subprocess.run([sys.executable, str(HERE.parent / 'ros' / 'observer_identifier.py'), str(out),
                         '--timeout', str(timeout), '--no-records'] + [a for u in until for a in ('--until', u)]
-                       + list(extra), cwd=tmp, env=ros_env(), capture_output=True, text=True, timeout=timeout + 40)
+                       + list(extra), cwd=tmp, env=ros_env(**_dom_env(domain)),
+                       capture_output=True, text=True, timeout=timeout + 40)
     rec = json.loads(out.read_text()) if out.exists() else {'ok': False, 'diagnostics': []}
     rec['_rc'] = p.returncode
     return rec
@@ -360,54 +376,6 @@ def _loadable(model):
     a, ma = load_model(model)
     b, mb = load_model(str(model) + '-rls')
     return ma, mb
-
-
-def test_sigkill_at_random_moments_and_during_saves(ros_executable, colcon_install, tmp_path):
-    """SIGKILL 4 times (twice the moment a save's temporary directory appears, twice at a random
-    moment): each time both model directories load with model_io.load_model, the training worker
-    does not outlive its node, and the restarted identifier resumes from the last model."""
-    model = tmp_path / 'model'
-    sim = _sim(ros_executable, colcon_install, tmp_path, 'sim')
-    rng = random.Random(6)
-    params = [f'model_path:={model}', 'save_period_s:=1.0']
-    try:
-        node = _identifier(ros_executable, colcon_install, tmp_path, 'ident0', params)
-        assert _wait_for(lambda: (model / 'metadata.json').is_file() and
-                         (Path(str(model) + '-rls') / 'metadata.json').is_file(), 90), node.text()[-3000:]
-        killed_in_save = 0
-        for cycle in range(4):
-            kids = children(node.pid)
-            if cycle % 2 == 0:
-                # the moment a save is under way: its temporary directory exists
-                in_save = _wait_for(lambda: any(p.name.startswith('.model') and '.tmp-' in p.name
-                                                for p in tmp_path.iterdir()), 20, step=0.0005)
-                killed_in_save += bool(in_save)
-            else:
-                time.sleep(rng.uniform(0.2, 2.5))
-            node.kill()
-            assert wait_gone(kids, 8), f'cycle {cycle}: training worker {kids} outlived the killed node'
-            ma, mb = _loadable(model)
-            assert ma['method'] == 'per-ddpg' and mb['method'] == 'rls'
-            node = _identifier(ros_executable, colcon_install, tmp_path, f'ident{cycle + 1}', params)
-            assert _wait_for(lambda: 'resumed from' in node.text(), 60), node.text()[-3000:]
-            # wait for a save of the restarted node before the next kill
-            t_saved = (model / 'metadata.json').stat().st_mtime
-            assert _wait_for(lambda: (model / 'metadata.json').is_file() and
-                             (model / 'metadata.json').stat().st_mtime > t_saved, 30), node.text()[-3000:]
-        assert killed_in_save >= 1, 'never caught a save in progress'
-        # the last restart predicts at once, as well as a trained model does
-        rec = _observe(tmp_path, 'after_kills', ['published>100'], timeout=60)
-        assert rec['ok'], rec.get('diagnostics', [])[-1:]
-        d = rec['diagnostics'][-1]
-        assert float(d['rls.skill']) > 0.9 and d['agent_status'] in ('resumed', 'training'), d
-        assert 'Traceback' not in node.text()
-        kids = children(node.pid)
-        assert node.stop(signal.SIGINT, 40) == 0, node.text()[-3000:]
-        assert wait_gone(kids, 10)
-    finally:
-        for p in [sim] + ([node] if 'node' in locals() else []):
-            if p.alive():
-                p.kill()
 
 
 @pytest.mark.parametrize('sig', [signal.SIGTERM, signal.SIGINT], ids=['SIGTERM', 'SIGINT'])
@@ -580,3 +548,57 @@ def test_invalid_values_at_run_time_refused_never_half_applied(ident_params):
 def test_invalid_values_at_start_up_refused(ros_executable, colcon_install, ident_params, tmp_path):
     from faultkit import check_startup_refusals
     check_startup_refusals(ros_executable('identifier'), installed_env(colcon_install), ident_params, tmp_path)
+
+
+# the last test of the module (see _other_domain)
+def test_sigkill_at_random_moments_and_during_saves(ros_executable, colcon_install, tmp_path):
+    """SIGKILL 4 times (twice the moment a save's temporary directory appears, twice at a random
+    moment): each time both model directories load with model_io.load_model, the training worker
+    does not outlive its node, and the restarted identifier resumes from the last model."""
+    model = tmp_path / 'model'
+    dom = _other_domain()
+    sim = _sim(ros_executable, colcon_install, tmp_path, 'sim', domain=dom)
+    rng = random.Random(6)
+    params = [f'model_path:={model}', 'save_period_s:=1.0']
+    try:
+        node = _identifier(ros_executable, colcon_install, tmp_path, 'ident0', params, domain=dom)
+        assert _wait_for(lambda: (model / 'metadata.json').is_file() and
+                         (Path(str(model) + '-rls') / 'metadata.json').is_file(), 90), node.text()[-3000:]
+        killed_in_save = 0
+        orphans = []
+        for cycle in range(4):
+            kids = children(node.pid)
+            if cycle % 2 == 0:
+                # the moment a save is under way: its temporary directory exists
+                in_save = _wait_for(lambda: any(p.name.startswith('.model') and '.tmp-' in p.name
+                                                for p in tmp_path.iterdir()), 20, step=0.0005)
+                killed_in_save += bool(in_save)
+            else:
+                time.sleep(rng.uniform(0.2, 2.5))
+            node.kill()
+            if not wait_gone(kids, 8):
+                orphans.append(f'cycle {cycle}: training worker {kids} outlived the killed node by 8 s')
+                node.cleanup()            # (after noting it) so that the next cycles run on a clean machine
+            ma, mb = _loadable(model)
+            assert ma['method'] == 'per-ddpg' and mb['method'] == 'rls'
+            node = _identifier(ros_executable, colcon_install, tmp_path, f'ident{cycle + 1}', params, domain=dom)
+            assert _wait_for(lambda: 'resumed from' in node.text(), 60), node.text()[-3000:]
+            # wait for a save of the restarted node before the next kill
+            t_saved = (model / 'metadata.json').stat().st_mtime
+            assert _wait_for(lambda: (model / 'metadata.json').is_file() and
+                             (model / 'metadata.json').stat().st_mtime > t_saved, 30), node.text()[-3000:]
+        assert killed_in_save >= 1, 'never caught a save in progress'
+        # the last restart predicts at once, as well as a trained model does
+        rec = _observe(tmp_path, 'after_kills', ['published>100'], timeout=60, domain=dom)
+        assert rec['ok'], rec.get('diagnostics', [])[-1:]
+        d = rec['diagnostics'][-1]
+        assert float(d['rls.skill']) > 0.9 and d['agent_status'] in ('resumed', 'training'), d
+        assert 'Traceback' not in node.text()
+        kids = children(node.pid)
+        assert node.stop(signal.SIGINT, 40) == 0, node.text()[-3000:]
+        assert wait_gone(kids, 10)
+        assert not orphans, '\n'.join(orphans)
+    finally:
+        for p in [sim] + ([node] if 'node' in locals() else []):
+            if p.alive():
+                p.kill()

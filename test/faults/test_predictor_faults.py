@@ -46,6 +46,7 @@ PLAN = [
     dict(name='final_100hz', kind='good', n=1000, rate_hz=100),
 ]
 PHASE = {p['name']: i for i, p in enumerate(PLAN)}
+SETTLE = {'future_stamps': 'settle_future', 'invalid_nanosec': 'settle_nanosec'}
 DROP_REASONS = ('nonfinite', 'out_of_range', 'zero_stamp', 'duplicate', 'out_of_order', 'no_rudder',
                 'rudder_nonfinite', 'rudder_out_of_range', 'future_stamp', 'bad_stamp')
 
@@ -123,11 +124,11 @@ def test_a_prediction_for_every_good_state(stream, name):
 @pytest.mark.parametrize('name', ['future_stamps', 'invalid_nanosec'])
 def test_impossible_stamps_rejected_without_losing_good_data(stream, name):
     ph, before, _ = _phase(stream, name)
-    settle, _, after = _phase(stream, 'settle_' + name.split('_')[-1])
+    settle, _, after = _phase(stream, SETTLE[name])
     got = deltas(before, after)
     n_bad = sum(ph['expect'].values())
     n_good = ph['sent']['good_state'] + settle['sent']['good_state']
-    preds = _preds(stream, name).get('predictions', 0) + _preds(stream, 'settle_' + name.split('_')[-1]).get(
+    preds = _preds(stream, name).get('predictions', 0) + _preds(stream, SETTLE[name]).get(
         'predictions', 0)
     dropped = sum(got.get(r, 0) for r in DROP_REASONS)
     # every good state predicted for, the bad ones counted as rejections, and nothing else

@@ -1,0 +1,95 @@
+"""Markdown tables of the fault suite's stream runs, for docs/hardening.md.
+
+    .venv/bin/python test/faults/report.py [results/faults]
+
+Reads the driver summaries the tests keep (``identifier_stream.json``, ``predictor_stream.json``,
+``soak_short.json`` under results/faults/) and prints, per node, one row per phase: what was sent
+(bad messages by kind, good states), what the node did (its rejection counters on /diagnostics
+moved by), the good data lost (good states not paired — identifier — or not predicted for —
+predictor) and the one-step skill of its predictions against persistence in that phase.
+"""
+import json
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path[:0] = [str(HERE), str(HERE.parent)]
+
+from faultkit import deltas, diag_int  # noqa: E402
+
+
+def _fmt_sent(sent):
+    bad = {k: v for k, v in sent.items() if not k.startswith('good_')}
+    parts = [f'{k} {v}' for k, v in sorted(bad.items())]
+    return ', '.join(parts) or '—'
+
+
+def stream_table(res, node):
+    rows = ['| phase | bad messages sent | good states | node did (counters moved) | good data lost | predictions '
+            '| skill vs persistence |', '|---|---|---|---|---|---|---|']
+    prev = res.get('diag_before')
+    for i, ph in enumerate(res['phases']):
+        d = ph['diag']
+        got = deltas(prev, d) if d and prev else {}
+        n_good = ph['sent'].get('good_state', 0) + ph['sent'].get('state_bad_unused_fields', 0)
+        bp = res['by_phase'].get(str(i), {})
+        if node == 'identifier':
+            lost = n_good - (diag_int(d, 'transitions') - diag_int(prev, 'transitions'))
+        else:
+            lost = n_good - bp.get('predictions', 0)
+        did = ', '.join(f'{k} +{v}' for k, v in sorted(got.items()) if k not in ('decimated', 'dt_estimation')) or '—'
+        if ph['notes'].get('burst_wall_s'):
+            did += f' (burst: {2 * n_good} messages in {ph["notes"]["burst_wall_s"]:.2f} s)'
+        if 'diagnostics_during' in ph['notes']:
+            did += f' ({ph["notes"]["diagnostics_during"]} /diagnostics during the silence)'
+        skill = bp.get('skill_settled', bp.get('skill'))
+        rows.append(f'| {ph["name"]} | {_fmt_sent(ph["sent"])} | {n_good} | {did} | '
+                    f'{lost if n_good else "—"} | {bp.get("predictions", 0)}'
+                    f'{" (" + str(bp["nonfinite"]) + " non-finite)" if bp.get("nonfinite") else ""} | '
+                    f'{"%.4f" % skill if skill is not None else "—"} |')
+        prev = d
+    extra = [f'predictions received: reliable {res["predictions"].get("reliable", 0)}, best effort '
+             f'{res["predictions"].get("best_effort", 0)}, transient-local (incompatible) '
+             f'{res["predictions"].get("transient_local", 0)} ({res.get("incompatible_qos_events", 0)} '
+             f'incompatible-QoS events); node alive at the end: {res.get("node_alive")}; '
+             f'{res.get("elapsed_s", 0):.0f} s']
+    if res.get('paths'):
+        p = res['paths']
+        extra.append(f'predicted paths: {sum(v[0] for v in p.values())}, poses {sum(v[1] for v in p.values())}, '
+                     f'non-finite poses {sum(v[2] for v in p.values())}')
+    return '\n'.join(rows) + '\n\n' + '; '.join(extra) + '\n'
+
+
+def soak_table(res):
+    v = res['verdict']
+    rows = ['| node | RSS first half end (MB) | RSS at end (MB) | peak (MB) | slope, 2nd half (MB/min) | bounded |',
+            '|---|---|---|---|---|---|']
+    for name in ('simulator', 'identifier', 'predictor'):
+        if name in v:
+            x = v[name]
+            rows.append(f'| {name} | {x["rss_first_mb"]:.0f} | {x["rss_last_mb"]:.0f} | {x["peak_mb"]:.0f} | '
+                        f'{x["slope_mb_per_min"]:+.2f} | {"yes" if x["bounded"] else "NO"} |')
+    c = v.get('_counts', {})
+    rej = {k: n for k, n in v.get('_rejections', {}).items() if n}
+    return ('\n'.join(rows) + f'\n\n{res["minutes"]:g} min at {res["rtf"]:g}x: states {c.get("states")}, predictions '
+            f'identifier {c.get("identifier_predictions")}, predictor {c.get("predictor_predictions")}; replay buffer '
+            f'{v.get("_buffer")}; injected {sum(res["injected"].values())} bad messages; rejections '
+            + ', '.join(f'{k} {n}' for k, n in sorted(rej.items())) + '\n')
+
+
+def main():
+    d = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE.parents[1] / 'results' / 'faults'
+    for name, node in (('identifier_stream', 'identifier'), ('predictor_stream', 'predictor')):
+        f = d / f'{name}.json'
+        if f.exists():
+            print(f'### {node}\n')
+            print(stream_table(json.loads(f.read_text()), node))
+    for name in ('soak_short', 'soak_long'):
+        f = d / f'{name}.json'
+        if f.exists():
+            print(f'### {name}\n')
+            print(soak_table(json.loads(f.read_text())))
+
+
+if __name__ == '__main__':
+    main()
