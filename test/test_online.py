@@ -1,5 +1,4 @@
 """Unit tests of the online core (ship_ident.online), without ROS."""
-import math
 import time
 
 import numpy as np

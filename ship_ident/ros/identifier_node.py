@@ -47,7 +47,6 @@ diagnostics and save periods run on the steady clock.
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import threading
@@ -70,7 +69,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from ship_ident.errors import ShipIdentError
-from ship_ident.online import OnlineConfig, OnlineIdentifier, REJECTION_REASONS
+from ship_ident.online import OnlineConfig, OnlineIdentifier
 from ship_ident.ros import conversions as cv
 from ship_ident.ros import params
 

@@ -7,7 +7,6 @@ worker all along; its window RMSE on /diagnostics is checked against persistence
 same bounded run.
 """
 import json
-import math
 import signal
 import subprocess
 import sys
