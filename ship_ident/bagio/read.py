@@ -42,7 +42,22 @@ NAVSAT_STATUS_NO_FIX = -1     # sensor_msgs/NavSatStatus.STATUS_NO_FIX
 
 
 class BagReadError(ShipIdentError):
-    """A bag cannot be read: missing, truncated or corrupt, or a required topic absent or mistyped."""
+    """A bag cannot be read: missing, truncated or corrupt, or a required topic absent or mistyped.
+
+    The message is always one line: runs of whitespace (the newlines of a wrapped library message,
+    such as a YAML parser's pointer to the bad column) become single spaces.
+    """
+
+    def __init__(self, message: str = ''):
+        super().__init__(one_line(message))
+
+
+def one_line(text, limit: int = 0) -> str:
+    """``text`` on one line (whitespace runs -> one space); cut to ``limit`` characters if > 0."""
+    out = ' '.join(str(text).split())
+    if limit and len(out) > limit:
+        out = out[:max(0, limit - 3)].rstrip() + '...'
+    return out
 
 
 @dataclass
@@ -163,7 +178,8 @@ class BagMessage:
 
 
 def _describe(exc: BaseException) -> str:
-    text = str(exc).strip() or exc.__class__.__name__
+    """A library exception for an error line: its class and message, on one line, at most 400 characters."""
+    text = one_line(exc, 400) or exc.__class__.__name__
     return f'{exc.__class__.__name__}: {text}' if exc.__class__.__name__ not in text else text
 
 

@@ -92,6 +92,25 @@ def test_cli_bad_bag_is_one_line_and_exit_2(tmp_path, usv_messages, capsys):
     assert 'truncated or corrupt MCAP file' in capsys.readouterr().err
 
 
+def test_garbage_metadata_yaml_is_one_error_line(tmp_path, usv_messages, capsys):
+    """A YAML parser's message spans several lines (it points at the bad column): the error is one line."""
+    bag = write_messages(tmp_path / 'b', usv_messages[:500], storage='mcap')
+    (tmp_path / 'b' / 'metadata.yaml').write_text('rosbag2_bagfile_information: [unclosed\n\t: :')
+    with pytest.raises(BagReadError) as exc:
+        read_sensors(bag)
+    msg = str(exc.value)
+    assert '\n' not in msg and msg.startswith(f'{bag}: truncated or corrupt bag'), msg
+    assert 'YAML' in msg and len(msg) < 800
+    rc = cli.main(['extract', '--bag', str(bag), '--out', str(tmp_path / 'o.csv')])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count('\n') == 1 and err.startswith('ship-ident extract: error: '), err
+    assert not (tmp_path / 'o.csv').exists()
+
+
+def test_bag_read_error_is_always_one_line():
+    assert str(BagReadError('a\n  b\t\tc\r\n')) == 'a b c'
+
+
 def test_no_fix_stretch_nan_fields_and_jumps_are_skipped_and_counted(tmp_path, usv_truth_hi, usv_messages):
     msgs = _copy(usv_messages)
     gps = [m for m in msgs if m.topic == '/gps/fix']
