@@ -12,6 +12,9 @@ os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
 os.environ.setdefault('SHIP_IDENT_TEST_DOMAIN', str(20 + os.getpid() % 80))
 os.environ['ROS_DOMAIN_ID'] = os.environ['SHIP_IDENT_TEST_DOMAIN']
 os.environ.setdefault('RMW_IMPLEMENTATION', 'rmw_fastrtps_cpp')
+# Tests SIGKILL nodes on purpose; a killed Fast DDS participant can leave its shared-memory port
+# locked and stall later participants of the same domain for minutes. UDP over loopback only.
+os.environ['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'
 
 REPO = Path(__file__).resolve().parents[1]
 VENV_BIN = Path(sys.executable).parent
@@ -22,6 +25,7 @@ def ros_env(**extra) -> dict:
     env = dict(os.environ)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     env['ROS_DOMAIN_ID'] = os.environ['ROS_DOMAIN_ID']
+    env['FASTDDS_BUILTIN_TRANSPORTS'] = 'UDPv4'
     env['PATH'] = f'{VENV_BIN}{os.pathsep}{env.get("PATH", "")}'
     env['PYTHONUNBUFFERED'] = '1'
     env.update({k: str(v) for k, v in extra.items()})
