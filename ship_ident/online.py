@@ -29,6 +29,11 @@ stamp ``t`` following the last paired state (stamp ``t0``) of the same segment:
   *sustained* — a bag looping or an older bag of a series — and a new segment starts there
   (``segments`` counter): what was learned is kept, pairing restarts in the new segment.
   The state that opened the segment gets no prediction (it was judged before it was confirmed).
+* ``t - t0 > max_forward_jump`` (default 60 s of stream time): a jump far ahead, judged like a jump
+  back: alone it is ``future_stamp`` (dropped; pairing goes on from ``t0``, so one garbage stamp
+  costs no good data), sustained it opens a new segment (a later bag, a long outage).
+* a header stamp with ``nanosec >= 1e9`` is not a valid ``builtin_interfaces/Time``: the node
+  rejects it as ``bad_stamp`` before it gets here (:meth:`TransitionFormer.reject`).
 
 The rudder (``std_msgs/Float64`` carries no stamp) is held from message to message, as a control
 loop would hold it. Each state is paired with the rudder that was held when the state was
@@ -61,6 +66,7 @@ from __future__ import annotations
 import math
 import os
 import queue
+import sys
 import threading
 import time
 from collections import deque
@@ -73,7 +79,7 @@ from ship_ident.errors import ShipIdentError
 
 REJECTION_REASONS = ('nonfinite', 'out_of_range', 'zero_stamp', 'duplicate', 'out_of_order', 'no_rudder',
                      'stale_rudder', 'gap', 'decimated', 'dt_estimation', 'rudder_nonfinite',
-                     'rudder_out_of_range', 'handoff_dropped')
+                     'rudder_out_of_range', 'handoff_dropped', 'future_stamp', 'bad_stamp')
 # ``gap``, ``decimated``, ``stale_rudder``, ``dt_estimation`` are states that were *predicted for*
 # but not paired; the others were dropped. ``segments`` counts sustained jumps back.
 
@@ -107,7 +113,7 @@ class TransitionFormer:
     """Pairs states on the interval ``dt`` (see the module docstring for the rules)."""
 
     def __init__(self, dt: float = 0.0, gap_factor: float = 1.5, min_factor: float = 0.5,
-                 rudder_timeout: float = 0.0, dt_estimate_samples: int = 10):
+                 rudder_timeout: float = 0.0, dt_estimate_samples: int = 10, max_forward_jump: float = 60.0):
         if not (dt >= 0 and math.isfinite(dt)):
             raise OnlineError(f'dt must be >= 0 (0 = from the stream), got {dt}')
         if not gap_factor > 1.0:
@@ -116,6 +122,8 @@ class TransitionFormer:
             raise OnlineError(f'min_factor must be in [0, 1), got {min_factor}')
         if not (rudder_timeout >= 0 and math.isfinite(rudder_timeout)):
             raise OnlineError(f'rudder_timeout must be >= 0 (0 = 2.5 dt), got {rudder_timeout}')
+        if not max_forward_jump > 0:
+            raise OnlineError(f'max_forward_jump must be > 0 s, got {max_forward_jump}')
         if dt_estimate_samples < 1:
             raise OnlineError(f'dt_estimate_samples must be >= 1, got {dt_estimate_samples}')
         self.dt = float(dt)
@@ -124,6 +132,7 @@ class TransitionFormer:
         self.min_factor = float(min_factor)
         self._rudder_timeout = float(rudder_timeout)
         self.dt_estimate_samples = int(dt_estimate_samples)
+        self.max_forward_jump = float(max_forward_jump)
         self.counts: Dict[str, int] = {k: 0 for k in REJECTION_REASONS}
         self.counts['segments'] = 0
         self.n_states = 0
@@ -140,7 +149,7 @@ class TransitionFormer:
         self._cur_date: Optional[float] = None        # and its date (a state stamp), None = fresh
         self._last_t: Optional[float] = None           # latest state stamp accepted in this segment
         self._anchor: Optional[Tuple[float, np.ndarray]] = None   # last state that can start a pair
-        self._pending: Optional[Tuple[float, np.ndarray, bool]] = None  # candidate start of a segment
+        self._pending = None     # (t, s, fresh, src, reason): candidate start of a segment
         self._intervals: List[float] = []
         self._est_last_t: Optional[float] = None
         self._cur_src = 0.0
@@ -221,6 +230,13 @@ class TransitionFormer:
         age = t - self._cur_date
         return age <= self.rudder_timeout + 1e-9 * max(1.0, abs(t))
 
+    def reject(self, reason: str) -> StateEvent:
+        """Count a state the caller found bad before it could be judged here (e.g. ``bad_stamp``:
+        a header stamp with nanosec >= 1e9, an invalid builtin_interfaces/Time)."""
+        self.n_states += 1
+        self._count(reason)
+        return StateEvent(t=math.nan, reason=reason)
+
     def on_state(self, t: float, u: float, v: float, r: float, src: Optional[float] = None) -> StateEvent:
         """Judge one state (stamp ``t`` s, ``u, v, r`` SI FRD); ``src``: its publication time (any
         clock shared with the rudder's, e.g. the DDS source timestamp in ns), None = arrival order."""
@@ -255,10 +271,12 @@ class TransitionFormer:
             ev.reason = 'duplicate'
             return ev
         if last is not None and t < last:
-            return self._back_jump(ev, u, v, r)
-        # t is ahead of the stream: a pending candidate segment was a single late message
+            return self._jump(ev, u, v, r, 'out_of_order')
+        if last is not None and t - last > self.max_forward_jump:
+            return self._jump(ev, u, v, r, 'future_stamp')
+        # t continues the stream: a pending candidate segment was a single late (or future) message
         if self._pending is not None:
-            self._count('out_of_order')
+            self._count(self._pending[4])
             self._pending = None
         return self._accept(ev, u, v, r)
 
@@ -285,13 +303,15 @@ class TransitionFormer:
         ev.reason = 'dt_estimation'
         return ev
 
-    def _back_jump(self, ev: StateEvent, u, v, r) -> StateEvent:
+    def _jump(self, ev: StateEvent, u, v, r, reason: str) -> StateEvent:
+        """A jump back (``out_of_order``) or far ahead (``future_stamp``, more than
+        ``max_forward_jump`` s): a candidate new segment, confirmed only by the next state."""
         t = ev.t
         # the rudder's date is on the old segment's clock: the new segment's rudders are judged
         # from its own states on
         fresh = True
         if self._pending is not None:
-            pt, ps, pfresh, psrc = self._pending
+            pt, ps, pfresh, psrc, preason = self._pending
             d = t - pt
             if 0 < d <= self.gap_factor * self.dt:
                 # sustained: a new segment starting at the pending state
@@ -304,11 +324,11 @@ class TransitionFormer:
                 self._cur_date = None if self._cur_date is None or self._cur_date == -math.inf else pt
                 ev.new_segment = True
                 return self._accept(ev, u, v, r)
-            # not a continuation of the candidate: the candidate was a single late message;
+            # not a continuation of the candidate: the candidate was a single bad message;
             # this one becomes the new candidate
-            self._count('out_of_order')
-        self._pending = (t, self._state(u, v, r), fresh, self._cur_src)
-        ev.reason = 'out_of_order'    # provisional: counted when resolved (see above / on_state)
+            self._count(preason)
+        self._pending = (t, self._state(u, v, r), fresh, self._cur_src, reason)
+        ev.reason = reason            # provisional: counted when resolved (see above / on_state)
         return ev
 
     def _accept(self, ev: StateEvent, u, v, r) -> StateEvent:
@@ -502,6 +522,23 @@ class BestSelector:
 # =============================================================================================
 # trainer
 # =============================================================================================
+def _die_with_parent(parent_pid: int) -> None:
+    """Linux: ask the kernel to SIGKILL this process when its parent dies (PR_SET_PDEATHSIG), a
+    second line behind the loop's own parent check, so a SIGKILLed node never leaves a worker."""
+    if not sys.platform.startswith('linux'):
+        return
+    try:
+        import ctypes
+        import signal
+        libc = ctypes.CDLL(None, use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        if os.getppid() != parent_pid:       # the parent died before the request was made
+            os._exit(0)
+    except (OSError, AttributeError):
+        pass
+
+
 def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: dict, initial,
                   updates_per_sample: float, sync_period_s: float, burst: int, warmup: int,
                   torch_threads: int, in_process: bool, parent_pid: int, idle_pause_s: float):
@@ -521,6 +558,8 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
             # the pipe, and multiprocessing's exit handler would join the feeder thread forever
             # (observed: orphaned workers blocked in pipe_write after a fault test killed the node).
             out_q.cancel_join_thread()
+            cmd_q.cancel_join_thread()
+            _die_with_parent(parent_pid)
             try:
                 os.nice(10)      # background work: the node's callbacks win any contention for a core
             except OSError:
@@ -845,6 +884,8 @@ class OnlineConfig:
     rls_hyperparameters: dict = field(default_factory=dict)
     diagnostics_window: int = 600       # transitions in the sliding window
     rudder_timeout: float = 0.0         # s; 0 = 2.5 dt
+    max_forward_jump: float = 60.0      # s of stream time: a jump further ahead is a candidate segment
+    lr_final_fraction: float = 0.1      # floor of the agent's cosine lr schedule (online: keep adapting)
     seed: int = 0
     trainer_mode: str = 'process'       # process | thread
     sync_period_s: float = 1.0
@@ -872,7 +913,8 @@ class OnlineIdentifier:
             raise OnlineError(f'method must be per-ddpg, rls or best, got {c.method!r}')
         if c.warmup_samples < 1:
             raise OnlineError(f'warmup_samples must be >= 1, got {c.warmup_samples}')
-        self.former = TransitionFormer(dt=c.dt, rudder_timeout=c.rudder_timeout)
+        self.former = TransitionFormer(dt=c.dt, rudder_timeout=c.rudder_timeout,
+                                       max_forward_jump=c.max_forward_jump)
         self.window = WindowMetrics(c.diagnostics_window)
         try:
             self.rls = RLS.from_state(*rls_initial) if rls_initial is not None else RLS(seed=c.seed, **c.rls_hyperparameters)
@@ -898,6 +940,10 @@ class OnlineIdentifier:
             fields = getattr(getattr(self._agent_cls, 'defaults', None), '__dataclass_fields__', {})
             if 'warmup' in fields:
                 hp.setdefault('warmup', c.warmup_samples)   # the agent fits its scaler on the same warm-up
+            if 'lr_final_fraction' in fields:
+                # the paper's cosine schedule ends at lr 0 after its update budget (~15-20 min online):
+                # a node that runs for weeks must keep adapting, so the online default is a floor
+                hp.setdefault('lr_final_fraction', c.lr_final_fraction)
             self.agent_hyperparameters = hp
             if self.agent is None:
                 # Build one instance now: the first one imports what its optimiser needs (torch's
@@ -949,6 +995,10 @@ class OnlineIdentifier:
     # -- inputs -------------------------------------------------------------------------------
     def on_rudder(self, delta: float, src: Optional[float] = None) -> bool:
         return self.former.on_rudder(delta, src)
+
+    def reject_state(self, reason: str) -> None:
+        """Count a state the node rejected before judging it (``bad_stamp``)."""
+        self.former.reject(reason)
 
     def on_state(self, t: float, u: float, v: float, r: float, src: Optional[float] = None,
                  defer_learning: bool = False) -> Optional[Prediction]:

@@ -76,6 +76,46 @@ def test_two_unrelated_late_messages_are_both_out_of_order():
     assert pairs(ev)[-1] == (1.2, 1.3)
 
 
+def test_single_far_future_stamp_is_dropped_and_costs_no_pair():
+    f = TransitionFormer(dt=DT)
+    ev = []
+    for t in [1.0, 1.1, 1.2, 1.2 + 1e6, 1.3, 1.4, 2**31 - 1.0, 1.5]:
+        f.on_rudder(0.1)
+        ev.append(f.on_state(t, 5.0, 0.1, 0.01))
+    assert pairs(ev) == [(1.0, 1.1), (1.1, 1.2), (1.2, 1.3), (1.3, 1.4), (1.4, 1.5)]
+    assert f.counts['future_stamp'] == 2 and f.counts['segments'] == 0
+    assert not ev[3].predict and not ev[6].predict
+
+
+def test_sustained_jump_ahead_starts_a_segment():
+    f = TransitionFormer(dt=DT, max_forward_jump=60.0)
+    ev = []
+    for t in [1.0, 1.1, 5000.0, 5000.1, 5000.2]:
+        f.on_rudder(0.1)
+        ev.append(f.on_state(t, 5.0, 0.1, 0.01))
+    assert f.counts['segments'] == 1 and f.counts['future_stamp'] == 0
+    assert pairs(ev) == [(1.0, 1.1), (5000.0, 5000.1), (5000.1, 5000.2)]
+    # a silence shorter than the bound is only a gap
+    g = TransitionFormer(dt=DT, max_forward_jump=60.0)
+    ev = feed(g, [1.0, 1.1, 31.1, 31.2, 31.3])
+    assert g.counts['gap'] == 1 and g.counts['segments'] == 0 and g.counts['future_stamp'] == 0
+    assert pairs(ev)[-1] == (31.2, 31.3)
+
+
+def test_rejected_stamp_is_counted():
+    f = TransitionFormer(dt=DT)
+    ev = f.reject('bad_stamp')
+    assert not ev.predict and f.counts['bad_stamp'] == 1 and f.n_states == 1
+
+
+def test_online_agent_keeps_a_learning_rate_floor():
+    core = OnlineIdentifier(OnlineConfig(dt=DT, warmup_samples=20), start_trainer=False)
+    assert core.agent_hyperparameters['lr_final_fraction'] == pytest.approx(0.1)
+    core = OnlineIdentifier(OnlineConfig(dt=DT, warmup_samples=20,
+                                         agent_hyperparameters={'lr_final_fraction': 0.0}), start_trainer=False)
+    assert core.agent_hyperparameters['lr_final_fraction'] == 0.0
+
+
 def test_sustained_jump_back_starts_a_segment():
     f = TransitionFormer(dt=DT)
     first = [10.0 + DT * i for i in range(4)]

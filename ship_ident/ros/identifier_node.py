@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 import threading
 import time
@@ -57,9 +58,10 @@ import numpy as np
 
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -119,6 +121,12 @@ PARAMETERS = (
                      'metrics (600 = 60 s at 10 Hz)', range=(10, 100_000), read_only=True),
     params.ParamSpec('rudder_timeout', 0.0, 'a rudder older than this (s, on the state stamps\' clock) is '
                      'stale and its states are not paired; 0 = 2.5 dt', range=(0.0, 3600.0), read_only=True),
+    params.ParamSpec('max_forward_jump_s', 60.0, 'a state stamped more than this (s) after the previous one '
+                     'is a candidate new segment: alone it is rejected (future_stamp), followed by a state that '
+                     'continues from it it opens a new segment', range=(0.001, 1e9), read_only=True),
+    params.ParamSpec('lr_final_fraction', 0.1, 'floor of the agent\'s cosine learning-rate schedule (final lr / '
+                     'initial lr): > 0 keeps a node that runs for weeks adapting after the schedule has run out',
+                     range=(0.0, 1.0), read_only=True),
     params.ParamSpec('seed', 0, 'seed of the agent', range=(0, 2**31 - 1), read_only=True),
     params.ParamSpec('trainer', 'process', 'where the agent trains: a spawned process (never holds this '
                      'node\'s GIL) or a thread', choices=('process', 'thread'), read_only=True),
@@ -200,6 +208,7 @@ class IdentifierNode(Node):
                            agent_hyperparameters=json.loads(p['hyperparameters']),
                            rls_hyperparameters={'forgetting': p['rls_forgetting']},
                            diagnostics_window=p['diagnostics_window'], rudder_timeout=p['rudder_timeout'],
+                           max_forward_jump=p['max_forward_jump_s'], lr_final_fraction=p['lr_final_fraction'],
                            seed=p['seed'], trainer_mode=p['trainer'], sync_period_s=p['sync_period_s'])
         try:
             self.core = OnlineIdentifier(cfg, agent_initial=agent_initial, rls_initial=rls_initial)
@@ -224,6 +233,7 @@ class IdentifierNode(Node):
             self.create_timer(p['save_period_s'], self._periodic_save, clock=self._steady)
 
         self.n_odom = 0
+        self.n_callback_errors = 0    # exceptions raised while taking or handling a message (survived)
         self._cb_max = 0.0          # s, longest state callback up to the publication (since the last diagnostics)
         self._apply_max = 0.0       # s, longest weight rebuild
         self._latency = deque(maxlen=_LATENCY_KEEP)    # ns, arrival -> publication
@@ -265,6 +275,9 @@ class IdentifierNode(Node):
     def _on_state(self, msg: TwistStamped, info):
         t0 = time.perf_counter()
         self._drain_rudder()
+        if msg.header.stamp.nanosec >= 1_000_000_000:     # not a valid builtin_interfaces/Time
+            self.core.reject_state('bad_stamp')
+            return
         t = cv.stamp_to_sec(msg.header.stamp)
         tw = msg.twist
         u, v, r = cv.body_flu_to_frd(tw.linear.x, tw.linear.y, tw.angular.z)
@@ -316,6 +329,7 @@ class IdentifierNode(Node):
                   'agent', 'agent_status', 'agent_syncs', 'best_current', 'best_switches'):
             add(k, d[k])
         add('odom', self.n_odom)
+        add('callback_errors', self.n_callback_errors)
         for name, m in d['window'].items():
             for i, dof in enumerate('uvr'):
                 add(f'{name}.rmse.{dof}', float(m['rmse'][i]))
@@ -498,25 +512,66 @@ class IdentifierNode(Node):
         self.core.close()
 
 
+def spin_until_signalled(node, stop, on_error):
+    """Spin ``node`` until ``stop`` (a list the signal handlers append to) is non-empty.
+
+    An exception raised while the executor takes or handles a message (e.g. rclpy's ``RuntimeError:
+    Unable to convert call argument '0' to Python object`` from ``take_message`` when a message cannot
+    be converted) is passed to ``on_error`` and spinning goes on: one bad message must not end a node
+    that runs for weeks."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        while not stop:
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except (KeyboardInterrupt, ExternalShutdownException):
+                raise
+            except ShipIdentError:
+                raise
+            except Exception as exc:       # noqa: BLE001 - counted and logged, the node stays up
+                on_error(exc)
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+
+
+def install_stop_handlers():
+    """SIGINT/SIGTERM set a flag that the spin loop checks (rclpy's own handlers are not installed):
+    no KeyboardInterrupt can land inside the executor or a message conversion, so the node always
+    stops in order and saves. Returns (stop list, previous handlers)."""
+    stop = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    return stop, previous
+
+
 def main(args=None):
     rc = 0
     node = None
+    previous = {}
     try:
         try:
-            rclpy.init(args=args)
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         except Exception as exc:      # bad --ros-args and the like: one line, not a traceback
             if isinstance(exc, KeyboardInterrupt):
                 raise
             print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
             return 2
+        stop, previous = install_stop_handlers()
         try:
             node = IdentifierNode()
-            rclpy.spin(node)
+
+            def on_error(exc, node=node):
+                node.n_callback_errors += 1
+                node.get_logger().error(f'message dropped: {type(exc).__name__}: {exc}',
+                                        throttle_duration_sec=10.0)
+            if not stop:
+                spin_until_signalled(node, stop, on_error)
         except ShipIdentError as exc:
             print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
             rc = 2
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass            # SIGINT / SIGTERM: a clean stop, then the final save below
+        pass            # a clean stop, then the final save below
     finally:
         if node is not None:
             try:
@@ -530,8 +585,9 @@ def main(args=None):
                 node.destroy_node()
             except Exception:
                 pass
-        if rclpy.ok():
-            rclpy.shutdown()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return rc
 
 

@@ -36,6 +36,7 @@ run of consecutive samples, padded with its first state as ``ship-ident evaluate
 from __future__ import annotations
 
 import math
+import signal
 import sys
 import time
 from collections import deque
@@ -45,6 +46,7 @@ import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
+from rclpy.signals import SignalHandlerOptions
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -58,6 +60,7 @@ from ship_ident.errors import ShipIdentError
 from ship_ident.online import TransitionFormer
 from ship_ident.ros import conversions as cv
 from ship_ident.ros import params
+from ship_ident.ros.identifier_node import install_stop_handlers, spin_until_signalled
 
 NODE_NAME = 'predictor'
 
@@ -75,11 +78,17 @@ PARAMETERS = (
                      range=(0, 10_000)),
     params.ParamSpec('rudder_timeout', 0.0, 'a rudder older than this (s, on the state stamps\' clock) is '
                      'counted stale (it is still held); 0 = 2.5 dt', range=(0.0, 3600.0), read_only=True),
+    params.ParamSpec('max_forward_jump_s', 60.0, 'a state stamped more than this (s) after the previous one '
+                     'is a candidate new segment: alone it is rejected (future_stamp), followed by a state that '
+                     'continues from it it opens a new segment', range=(0.001, 1e9), read_only=True),
     params.ParamSpec('qos_depth', 100, 'keep-last depth of the (best-effort) input subscriptions',
                      range=(1, 100_000), read_only=True),
 )
 
 _LATENCY_KEEP = 5000
+ODOM_POSITION_MAX = 1e7     # m: |x|, |y| (ENU) beyond this are no position on Earth (its radius is 6.4e6 m)
+ODOM_QUAT_TOLERANCE = 0.01  # |q| must be 1 within this; then normalised
+PATH_POSITION_MAX = 1e9     # m: a predicted path beyond this is not published (predict_error)
 
 
 def _stamp(t: float) -> Time:
@@ -134,7 +143,8 @@ class PredictorNode(Node):
         self.method, self.meta, self.dt = load_served_model(p['model_path'], p['dt'])
         self.model_path = p['model_path']
         self.context_length = int(getattr(self.method, 'context_length', 1) or 1)
-        self.former = TransitionFormer(dt=self.dt, rudder_timeout=p['rudder_timeout'])
+        self.former = TransitionFormer(dt=self.dt, rudder_timeout=p['rudder_timeout'],
+                                       max_forward_jump=p['max_forward_jump_s'])
         self._window = deque(maxlen=self.context_length)
         self._window_t = None
         qos_in = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=p['qos_depth'],
@@ -150,7 +160,9 @@ class PredictorNode(Node):
         self._latency = deque(maxlen=_LATENCY_KEEP)
         self.n_published = 0
         self.n_paths = 0
-        self.counts = {'no_odom': 0, 'predict_error': 0, 'odom_nonfinite': 0}
+        self.counts = {'no_odom': 0, 'predict_error': 0, 'odom_nonfinite': 0, 'odom_out_of_range': 0,
+                       'odom_bad_stamp': 0}
+        self.n_callback_errors = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
         self.get_logger().info(f'serving {self.meta.get("method")} from {self.model_path} (dt {self.dt:g} s'
@@ -162,13 +174,25 @@ class PredictorNode(Node):
 
     def _on_odom(self, msg: Odometry, info=None):
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        vals = (p.x, p.y, q.x, q.y, q.z, q.w)
+        vals = (p.x, p.y, p.z, q.x, q.y, q.z, q.w)
         if not all(math.isfinite(v) for v in vals):
             self.counts['odom_nonfinite'] += 1
             return
+        norm = math.sqrt(q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w)
+        if (abs(p.x) > ODOM_POSITION_MAX or abs(p.y) > ODOM_POSITION_MAX or abs(p.z) > ODOM_POSITION_MAX
+                or not abs(norm - 1.0) <= ODOM_QUAT_TOLERANCE):
+            self.counts['odom_out_of_range'] += 1
+            return
+        st = msg.header.stamp
+        if st.nanosec >= 1_000_000_000 or (st.sec == 0 and st.nanosec == 0) or st.sec < 0:
+            self.counts['odom_bad_stamp'] += 1
+            return
         x, y = cv.enu_to_ned(p.x, p.y)
-        psi = cv.yaw_to_heading(cv.quaternion_to_yaw(q.x, q.y, q.z, q.w))
-        self._odom.append((cv.stamp_to_sec(msg.header.stamp), x, y, psi, msg.header.frame_id or 'odom'))
+        psi = cv.yaw_to_heading(cv.quaternion_to_yaw(q.x / norm, q.y / norm, q.z / norm, q.w / norm))
+        if not math.isfinite(psi):
+            self.counts['odom_nonfinite'] += 1
+            return
+        self._odom.append((cv.stamp_to_sec(st), x, y, psi, msg.header.frame_id or 'odom'))
 
     def _drain(self, sub, handler, limit=1000):
         for _ in range(limit):
@@ -194,6 +218,9 @@ class PredictorNode(Node):
 
     def _on_state(self, msg: TwistStamped, info):
         self._drain(self.sub_rudder, self._on_rudder)
+        if msg.header.stamp.nanosec >= 1_000_000_000:     # not a valid builtin_interfaces/Time
+            self.former.reject('bad_stamp')
+            return
         t = cv.stamp_to_sec(msg.header.stamp)
         tw = msg.twist
         u, v, r = cv.body_flu_to_frd(tw.linear.x, tw.linear.y, tw.angular.z)
@@ -240,8 +267,13 @@ class PredictorNode(Node):
                          y + (s[0] * math.sin(psi) + s[1] * math.cos(psi)) * lag, psi + s[2] * lag)
         try:
             rows = free_run_path(self.method, s, (x, y, psi), self.dt, horizon)
-        except (ShipIdentError, ValueError):
+        except (ShipIdentError, ValueError, OverflowError):
             self.counts['predict_error'] += 1
+            return
+        # never publish a non-finite (or absurd) path
+        if not (np.all(np.isfinite(rows)) and np.all(np.abs(rows[:, 3:5]) <= PATH_POSITION_MAX)):
+            self.counts['predict_error'] += 1
+            self.get_logger().warning('predicted path not finite: not published', throttle_duration_sec=10.0)
             return
         path = Path()
         path.header.stamp = _stamp(t)
@@ -273,6 +305,7 @@ class PredictorNode(Node):
         add('rudders', self.former.n_rudders)
         add('published', self.n_published)
         add('paths', self.n_paths)
+        add('callback_errors', self.n_callback_errors)
         for reason, n in sorted({**self.former.counts, **self.counts}.items()):
             add(f'rejected.{reason}', n)
         if self._latency:
@@ -293,17 +326,25 @@ class PredictorNode(Node):
 def main(args=None):
     rc = 0
     node = None
+    previous = {}
     try:
         try:
-            rclpy.init(args=args)
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         except Exception as exc:      # bad --ros-args and the like: one line, not a traceback
             if isinstance(exc, KeyboardInterrupt):
                 raise
             print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
             return 2
+        stop, previous = install_stop_handlers()
         try:
             node = PredictorNode()
-            rclpy.spin(node)
+
+            def on_error(exc, node=node):
+                node.n_callback_errors += 1
+                node.get_logger().error(f'message dropped: {type(exc).__name__}: {exc}',
+                                        throttle_duration_sec=10.0)
+            if not stop:
+                spin_until_signalled(node, stop, on_error)
         except ShipIdentError as exc:
             print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
             rc = 2
@@ -315,8 +356,9 @@ def main(args=None):
                 node.destroy_node()
             except Exception:
                 pass
-        if rclpy.ok():
-            rclpy.shutdown()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return rc
 
 
