@@ -378,6 +378,11 @@ def test_demo_command_runs_and_writes_its_outputs(agent, tmp_path):
         # publish within this short run on a loaded machine (its window entry then is absent)
         assert (out / 'per-ddpg' / 'weights.safetensors').is_file()
         assert summary['agent_updates'] and summary['agent_updates'] > 0
+        a = summary['agent']
+        assert a['name'] == 'per-ddpg' and a['updates'] > 0 and (a['ready'] or a['status'].startswith('not ready'))
+        assert a['in_window'] == ('per-ddpg' in summary['window'])
+    else:
+        assert summary['agent'] is None
 
 
 _ORPHAN_CHILD = r'''

@@ -286,6 +286,13 @@ def run(args):
                    'duration_s': args.duration, 'speed': args.speed, 'wall_s': wall,
                    'setup_s': t0 - t_start, 'samples': n, 'transitions': ident.n_transitions,
                    'agent_updates': ident.agent_stats.get('n_updates'),
+                   # always reported: 'not ready' when the worker never synced weights within the run
+                   # (a short run on a loaded machine), so a missing window entry is explained
+                   'agent': ({'name': agent, 'ready': bool(ident.agent is not None and ident.agent.ready),
+                              'status': (ident.agent_status if ident.agent is not None and ident.agent.ready
+                                         else f'not ready ({ident.agent_status})'),
+                              'syncs': ident.agent_syncs, 'updates': ident.agent_stats.get('n_updates'),
+                              'in_window': agent in metrics} if agent else None),
                    'window': {k: {'rmse': [float(x) for x in v['rmse']], 'rmse_mean_norm': v['rmse_mean_norm'],
                                   'skill': v['skill'], 'n': v['n']} for k, v in metrics.items()},
                    'holdout_turning_30': hold, 'rejections': ident.rejections(), 'models': saved,
