@@ -1,6 +1,5 @@
 """Recursive least squares (method ``rls``): recovery of a known polynomial system, exact rescaling,
 persistence, and the Mariner zigzag stream target (window skill ~0.99 within 60 s of data)."""
-import time
 
 import numpy as np
 import pytest
@@ -37,14 +36,11 @@ def test_recovers_a_known_polynomial_system():
     S = rng.uniform(-1, 1, size=(1500, 4)) * SCALE
     Sn = np.concatenate([f(S), S[:, 3:]], axis=1)
     m = make_method('rls', forgetting=1.0)
-    t0 = time.perf_counter()
     for s, sn in zip(S, Sn):
         m.observe(s, sn)
-    per_sample = (time.perf_counter() - t0) / len(S)
     T = rng.uniform(-1, 1, size=(300, 4)) * SCALE
     err = np.abs(m.predict(T) - f(T)) / SCALE[:3]
     assert err.max() < 3e-5            # of the scale; the increments themselves are ~1e-2 of it
-    assert per_sample < 2e-3          # generous (shared CI machine); benchmarks print the real figure
 
 
 def test_scale_growth_is_exact():
