@@ -15,6 +15,8 @@ identifier:
     save_period_s: 60.0      # wall seconds between saves
     diagnostics_window: 600  # transitions in the sliding window of the /diagnostics metrics
     rudder_timeout: 0.0      # a rudder older than this (s) is stale; 0 = 2.5 dt
+    max_forward_jump_s: 60.0 # a state this far (s) ahead of the last is a candidate segment: alone rejected (future_stamp)
+    lr_final_fraction: 0.1   # floor of the agent's cosine lr schedule (final/initial): keeps a long-running node adapting
     seed: 0                  # agent seed
     trainer: process         # process | thread: where the agent trains
     sync_period_s: 1.0       # wall seconds between weight syncs from the training worker

@@ -8,4 +8,5 @@ predictor:
     dt: 0.0                  # prediction interval (s); 0 = the model's
     horizon: 0               # steps of ship/predicted_path (free run, rudder held, Eq. 2); 0 = no path
     rudder_timeout: 0.0      # a rudder older than this (s) is counted stale; 0 = 2.5 dt
+    max_forward_jump_s: 60.0 # a state this far (s) ahead of the last is a candidate segment: alone rejected (future_stamp)
     qos_depth: 100           # keep-last depth of the best-effort input subscriptions
