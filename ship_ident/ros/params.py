@@ -20,7 +20,9 @@ What :func:`declare` does:
 
 * each parameter gets a ``ParameterDescriptor``: its description, ``read_only``, a
   ``FloatingPointRange`` / ``IntegerRange`` for numbers, and for string choices an
-  ``additional_constraints`` text (``one of: a, b``) that ``ros2 param describe`` shows;
+  ``additional_constraints`` text (``one of: a, b``) that ``ros2 param describe`` shows; a free
+  string states what it accepts with ``constraints=`` (which becomes that text), and a topic name
+  is checked with ``check=topic_name_check()`` (rcl's validation);
 * the parameter type is that of the default (``bool``, ``int``, ``float``, ``str``, or a list of
   them). An integer given for a float parameter (``-p duration_s:=20``, the usual trip-up of
   ``ros2 run``) is accepted as that float, at start-up and at run time;
@@ -54,7 +56,7 @@ from rclpy.parameter import Parameter
 from ship_ident.errors import ShipIdentError
 
 __all__ = ['ParamsError', 'ParamSpec', 'Params', 'declare', 'validate_value', 'params_file_dict',
-           'RCLError', 'rcl_error_text']
+           'RCLError', 'rcl_error_text', 'topic_name_check', 'TOPIC_CONSTRAINTS']
 
 #: what ``rclpy.init`` raises for a malformed ``--ros-args`` rule (``-p name``) or params file
 RCLError = _rclpy.RCLError
@@ -78,6 +80,9 @@ class ParamSpec:
     choices      allowed values of a string parameter
     read_only    True: settable at start-up only (``-p`` or a params file), refused afterwards
     check        optional ``f(value) -> reason | None`` for rules the range cannot express
+    constraints  optional text for ``ros2 param describe`` saying what is allowed where a range or
+                 choice list cannot (a free string: ``'an absolute ROS topic name'``); appended to
+                 the range or choices text when there is one
     """
 
     name: str
@@ -87,6 +92,7 @@ class ParamSpec:
     choices: Optional[Sequence[str]] = None
     read_only: bool = False
     check: Optional[Callable[[Any], Optional[str]]] = None
+    constraints: Optional[str] = None
 
     def __post_init__(self):
         kind = self.kind
@@ -123,11 +129,15 @@ class ParamSpec:
         return Parameter.Type.from_parameter_value(d)
 
     def constraints_text(self) -> str:
+        """``additional_constraints``: ``one of: a, b`` / ``0.1 to 1000``, then the stated constraints."""
         if self.choices is not None:
-            return 'one of: ' + ', '.join(self.choices)
-        if self.range is not None:
-            return f'{_fmt(self.range[0])} to {_fmt(self.range[1])}'
-        return ''
+            text = 'one of: ' + ', '.join(self.choices)
+        elif self.range is not None:
+            text = f'{_fmt(self.range[0])} to {_fmt(self.range[1])}'
+        else:
+            text = ''
+        extra = (self.constraints or '').strip()
+        return f'{text}; {extra}' if text and extra else (text or extra)
 
     def descriptor(self) -> ParameterDescriptor:
         d = ParameterDescriptor(name=self.name, type=self.ros_type.value, description=self.description,
@@ -181,6 +191,29 @@ def validate_value(spec: ParamSpec, value: Any) -> Optional[str]:
     if spec.check is not None:
         return spec.check(value)
     return None
+
+
+TOPIC_CONSTRAINTS = "an absolute ROS topic name: '/' then tokens of letters, digits and '_' separated by single '/'"
+
+
+def topic_name_check(absolute: bool = True, allow_empty: bool = False) -> Callable[[Any], Optional[str]]:
+    """A ``ParamSpec.check`` for a topic-name parameter: rcl's own validation (that of
+    ``rclpy.validate_full_topic_name``, or ``validate_topic_name`` for relative names too, which
+    may then use ``~`` and ``{substitutions}``). ``allow_empty``: '' is accepted (meaning "none")."""
+    def check(value) -> Optional[str]:
+        if not isinstance(value, str):
+            return f'expected a topic name, got {type(value).__name__}'
+        if value == '':
+            return None if allow_empty else 'a topic name must not be empty'
+        if absolute:
+            err = _rclpy.rclpy_get_validation_error_for_full_topic_name(value)
+        else:
+            err = _rclpy.rclpy_get_validation_error_for_topic_name(value)
+        if err is None:
+            return None
+        text, index = err
+        return f'{value!r} is not a valid {"absolute " if absolute else ""}topic name: {text} (at character {index})'
+    return check
 
 
 class Params:

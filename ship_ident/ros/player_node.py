@@ -24,8 +24,8 @@ topics (``/gps/fix``,
 =====================  ========================  ================================================
 
 The three ``ship/*`` topics are exactly the simulator's (types, frames, QoS reliable keep-last 100,
-REP 103 conversions from :mod:`ship_ident.ros.conversions`), so the identifier cannot tell the two
-apart. One estimated sample is published per grid point (``rate_hz``), stamped with its grid time
+REP 103 conversions from :mod:`ship_ident.ros.conversions`, per sample the order ``/clock``,
+``ship/rudder``, ``ship/state``, ``ship/odom``), so the identifier cannot tell the two apart. One estimated sample is published per grid point (``rate_hz``), stamped with its grid time
 on the bag's clock (``time_origin: bag``) or with the CSV's ``t`` (``time_origin: zero``, the
 simulator's convention: t = 0 at the bag's first whole second).
 
@@ -48,9 +48,11 @@ first seconds of the bag; ``loop`` replays it again and again, each pass shifted
 bag's length plus 1 s (rounded up to whole grid intervals), so that stamps and /clock keep
 increasing and the samples stay on the grid (the 1 s is a gap no transition bridges). Without ``loop`` the node exits with status 0 after the last message (having waited at
 most 2 s for acknowledgements). A bad bag or parameter is one error line and exit status 2.
+SIGINT or SIGTERM stop it cleanly at any moment (status 0), also while it reads the bag.
 """
 import importlib
 import math
+import signal
 import sys
 import time
 from dataclasses import fields
@@ -59,9 +61,10 @@ import numpy as np
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from builtin_interfaces.msg import Time
@@ -90,6 +93,13 @@ def _sign_check(v):
     return None if v in (1.0, -1.0) else f'must be 1 or -1, got {v!r}'
 
 
+_TOPIC_SETTINGS = ('gps_topic', 'imu_topic', 'rudder_topic')
+
+
+def _joint_check(v):
+    return None if v.strip() else 'a joint name must not be empty'
+
+
 def _setting_specs():
     out = []
     for f in fields(ExtractSettings):
@@ -101,6 +111,11 @@ def _setting_specs():
             kw = dict(choices=SETTING_CHOICES[f.name])
         elif f.name in SETTING_RANGES:
             kw = dict(range=SETTING_RANGES[f.name])
+        elif f.name in _TOPIC_SETTINGS:
+            kw = dict(check=params.topic_name_check(), constraints=params.TOPIC_CONSTRAINTS)
+        elif f.name == 'rudder_joint':
+            kw = dict(check=_joint_check, constraints='a non-empty joint name of the sensor_msgs/JointState '
+                                                      'rudder messages (unused for a std_msgs/Float64 rudder)')
         out.append(params.ParamSpec(f.name, f.default, f'extraction, as ship-ident extract: {help_text}',
                                     read_only=True, **kw))
     return tuple(out)
@@ -108,7 +123,9 @@ def _setting_specs():
 
 PARAMETERS = (
     params.ParamSpec('bag_path', '', 'the bag to replay: rosbag2 directory (mcap or sqlite3), bare .mcap file '
-                     'or ROS 1 .bag (required)', read_only=True),
+                     'or ROS 1 .bag (required)', read_only=True,
+                     constraints='required: the path of a rosbag2 directory (mcap or sqlite3 storage), '
+                                 'a bare .mcap file or a ROS 1 .bag'),
     params.ParamSpec('rate', 1.0, 'replay speed: bag seconds per wall second (5 = five times real time); '
                      '0 = as fast as the consumer keeps up', range=(0.0, 10000.0)),
     params.ParamSpec('loop', False, 'replay the bag again and again (stamps keep increasing)', read_only=True),
@@ -413,8 +430,8 @@ class PlayerNode(Node):
         state.header.stamp = stamp
         state.header.frame_id = 'base_link'
         state.twist.linear.x, state.twist.linear.y, state.twist.angular.z = vx, vy, wz
+        self.pub_rudder.publish(Float64(data=cv.rudder_to_ros(delta)))     # before the state, as the simulator
         self.pub_state.publish(state)
-        self.pub_rudder.publish(Float64(data=cv.rudder_to_ros(delta)))
         odom = Odometry()
         odom.header.stamp = stamp
         odom.header.frame_id = 'odom'
@@ -442,27 +459,69 @@ class PlayerNode(Node):
         return ok
 
 
+class _Stop(BaseException):
+    """SIGINT or SIGTERM while the node is being built (reading the bag, which may take a while)."""
+
+
 def main(args=None):
-    rc = 0
+    """Run the node; returns the exit status (0 done or stopped by SIGINT/SIGTERM, 2 bad input).
+
+    Signals are handled here rather than by rclpy's handlers (as in the simulator): from the start of
+    ``main()`` SIGINT and SIGTERM set a flag that the spin loop (``spin_once``, 0.1 s timeout)
+    checks, so the node is always destroyed and rclpy shut down in order; while the node is being
+    built (the bag is read and estimated) the signal ends that at once. Before ``main()`` (the
+    imports), ship_ident.ros's start-up handlers make a signal a clean exit 0.
+    """
+    stop = []
+    building = [False]
+
+    def on_signal(signum, frame):
+        stop.append(signum)
+        if building[0]:
+            building[0] = False
+            raise _Stop
+
+    # before rclpy.init, which (asked to install no handlers of its own) leaves these alone
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        rclpy.init(args=args)
-        node = None
-        try:
-            node = PlayerNode()
-            rclpy.spin_until_future_complete(node, node.finished)
-            if node.finished.done():
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except params.RCLError as exc:               # a malformed --ros-args rule or params file
+        print(f'{NODE_NAME}: error: {params.rcl_error_text(exc)}', file=sys.stderr)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        return 2
+    rc = 0
+    node = None
+    try:
+        if not stop:
+            building[0] = True
+            try:
+                node = PlayerNode()
+            finally:
+                building[0] = False
+        if node is not None and not stop:
+            executor = SingleThreadedExecutor()
+            executor.add_node(node)
+            while not stop and not node.finished.done():
+                executor.spin_once(timeout_sec=0.1)
+            if node.finished.done() and not stop:
                 node._wait_acks(_ACK_TIMEOUT_S)
-        except ShipIdentError as exc:
-            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
-            rc = 2
-        finally:
-            if node is not None:
-                node.close()
-                node.destroy_node()
-            if rclpy.ok():
-                rclpy.shutdown()
-    except (KeyboardInterrupt, ExternalShutdownException):
+            executor.shutdown()
+    except _Stop:
         pass
+    except ExternalShutdownException:
+        pass
+    except ShipIdentError as exc:
+        print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
+        rc = 2
+    finally:
+        building[0] = False
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return rc
 
 

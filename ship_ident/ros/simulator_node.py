@@ -19,7 +19,9 @@ topic              type                      content
 
 The topic names are relative, so in the root namespace they are ``/ship/state`` etc.; remap or
 push a namespace as usual. Publishers are reliable, keep-last 100 (a subscriber that falls more
-than 100 samples behind loses the oldest).
+than 100 samples behind loses the oldest). For each sample the order is ``/clock``, ``ship/rudder``,
+``ship/state``, ``ship/odom``: a consumer that pairs each state with the latest rudder received
+before it (the identifier) pairs state t with delta(t), the pairing of a CSV row.
 
 Time. Every header stamp is the simulation time ``t`` of its sample: the first sample is stamped
 0.0 s, the k-th ``k / rate_hz`` — the same ``t`` as the CSV of ``ship-ident simulate``. These are
@@ -236,15 +238,16 @@ class SimulatorNode(Node):
         self._last_t = s.t
         if self.pub_clock is not None:
             self.pub_clock.publish(ClockMsg(clock=stamp))
-        vx, vy, wz = cv.body_frd_to_flu(s.u, s.v, s.r)
+        # the rudder before the state: a consumer pairing each state with the latest rudder received
+        # before it (the identifier) then pairs state t with delta(t), as the CSV rows do
+        self.pub_rudder.publish(Float64(data=cv.rudder_to_ros(s.delta)))
 
+        vx, vy, wz = cv.body_frd_to_flu(s.u, s.v, s.r)
         state = TwistStamped()
         state.header.stamp = stamp
         state.header.frame_id = 'base_link'
         state.twist.linear.x, state.twist.linear.y, state.twist.angular.z = vx, vy, wz
         self.pub_state.publish(state)
-
-        self.pub_rudder.publish(Float64(data=cv.rudder_to_ros(s.delta)))
 
         odom = Odometry()
         odom.header.stamp = stamp
@@ -285,15 +288,21 @@ def main(args=None):
     stop = []
     rc = 0
     node = None
+    # before rclpy.init (asked to install no handlers of its own, it leaves these alone): a signal
+    # during the init is honoured right after it. Until here, ship_ident.ros's start-up handlers
+    # made a signal during the imports a clean exit 0.
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except params.RCLError as exc:               # a malformed --ros-args rule or params file
         print(f'{NODE_NAME}: error: {params.rcl_error_text(exc)}', file=sys.stderr)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         return 2
-    # after rclpy.init, which (asked for no handlers of its own) resets them
-    previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
-                for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
+        if stop:
+            return 0
         node = SimulatorNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
