@@ -93,6 +93,15 @@ def _json_object(text):
     return None
 
 
+def _model_dir(text):
+    if '\x00' in text:
+        return 'a path cannot contain NUL'
+    path = os.path.expanduser(text)
+    if text and os.path.exists(path) and not os.path.isdir(path):
+        return f'{text} exists and is not a directory'
+    return None
+
+
 PARAMETERS = (
     params.ParamSpec('dt', 0.0, 'sample interval of the transitions (s); 0 = the median interval of the '
                      'stream (or the resumed model\'s dt)', range=(0.0, 60.0), read_only=True),
@@ -109,12 +118,13 @@ PARAMETERS = (
                      read_only=True),
     params.ParamSpec('hyperparameters', '{}', 'agent hyperparameter overrides as a JSON object, e.g. '
                      '{"buffer_size": 100000} (names: ship_ident/learning/per_ddpg.py)', read_only=True,
-                     check=_json_object),
+                     check=_json_object, constraints='a JSON object of agent hyperparameter names to values'),
     params.ParamSpec('rls_forgetting', 0.9995, 'RLS forgetting factor lambda (memory about 1/(1-lambda) '
                      'samples)', range=(0.9, 1.0), read_only=True),
     params.ParamSpec('model_path', '', 'model directory to save to (every save_period_s and on shutdown) '
                      'and to resume from when it exists; RLS goes to <model_path>-rls; empty = do not save',
-                     read_only=True),
+                     read_only=True, check=_model_dir,
+                     constraints='a directory path (created when saving; empty = do not save)'),
     params.ParamSpec('save_period_s', 60.0, 'wall seconds between saves (with model_path)',
                      range=(1.0, 86400.0), read_only=True),
     params.ParamSpec('diagnostics_window', 600, 'transitions in the sliding window of the /diagnostics '

@@ -60,7 +60,7 @@ from ship_ident.errors import ShipIdentError
 from ship_ident.online import TransitionFormer
 from ship_ident.ros import conversions as cv
 from ship_ident.ros import params
-from ship_ident.ros.identifier_node import install_stop_handlers, spin_until_signalled
+from ship_ident.ros.identifier_node import _model_dir, install_stop_handlers, spin_until_signalled
 
 NODE_NAME = 'predictor'
 
@@ -71,7 +71,8 @@ class PredictorError(ShipIdentError):
 
 PARAMETERS = (
     params.ParamSpec('model_path', '', 'model directory to serve (ship-ident train --out, or the identifier\'s '
-                     'model_path); required', read_only=True),
+                     'model_path); required', read_only=True, check=_model_dir,
+                     constraints='the path of an existing model directory (metadata.json + weights.safetensors)'),
     params.ParamSpec('dt', 0.0, 'sample interval (s) of the prediction stamps and the path; 0 = the model\'s '
                      '(an explicit value must agree with it within 1 %)', range=(0.0, 60.0), read_only=True),
     params.ParamSpec('horizon', 0, 'steps of the predicted path on ship/predicted_path; 0 = no path',
