@@ -150,6 +150,47 @@ def test_player_bad_bag_exit_2(ros_executable, colcon_install, tmp_path, bag30):
     assert p.returncode == 2 and "rudder_unit" in p.stderr and 'Traceback' not in p.stderr
 
 
+def test_player_refuses_bad_topic_names_and_malformed_ros_args(ros_executable, colcon_install, tmp_path, bag30):
+    env = installed_env(colcon_install)
+    for arg, name in (('gps_topic:=/gps//fix', 'gps_topic'), ('imu_topic:=imu/data', 'imu_topic'),
+                      ('rudder_topic:=/rud der', 'rudder_topic'), ("rudder_joint:=''", 'rudder_joint')):
+        p = subprocess.run([str(ros_executable('player')), '--ros-args', '-p', f'bag_path:={bag30}', '-p', arg],
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=60)
+        lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
+        assert p.returncode == 2 and 'Traceback' not in p.stderr, p.stderr
+        assert len(lines) == 1 and lines[0].startswith(f"player: error: parameter '{name}'"), p.stderr
+    p = subprocess.run([str(ros_executable('player')), '--ros-args', '-p', 'bag_path'], cwd=tmp_path, env=env,
+                       capture_output=True, text=True, timeout=60)
+    ours = [ln for ln in p.stderr.splitlines() if ln.strip() and '[rcl]' not in ln]     # rcl logs its own line
+    assert p.returncode == 2 and 'Traceback' not in p.stderr, p.stderr
+    assert len(ours) == 1 and ours[0].startswith('player: error: invalid ROS arguments'), p.stderr
+
+
+def test_player_signals_at_any_moment_stop_cleanly(ros_executable, colcon_install, tmp_path, bag30):
+    """SIGINT or SIGTERM while the player imports, reads the bag, waits for subscribers or replays:
+    status 0, no traceback. (Not tried: the first ~0.1 s, the interpreter's start and the imports of
+    the setuptools console script before any ship_ident code runs; a signal there is Python's default.)"""
+    import signal
+    import time
+    env = installed_env(colcon_install)
+    fails = []
+    for k, delay in enumerate((0.3, 0.5, 0.8, 1.2, 1.8, 2.6, 3.5, 5.0)):
+        sig = (signal.SIGINT, signal.SIGTERM)[k % 2]
+        args = [str(ros_executable('player')), '--ros-args', '-p', f'bag_path:={bag30}', '-p', 'log_period_s:=0.0']
+        args += ['-p', 'wait_for_subscribers_s:=60.0'] if k % 4 < 2 else ['-p', 'rate:=1.0', '-p', 'loop:=true']
+        p = subprocess.Popen(args, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        p.send_signal(sig)
+        try:
+            out, err = p.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            out, err = p.communicate()
+        if p.returncode != 0 or 'Traceback' in err:
+            fails.append(f'{sig.name} after {delay} s: rc {p.returncode}\n{err[-1500:]}')
+    assert not fails, '\n\n'.join(fails)
+
+
 def test_player_with_installed_params_file(ros_executable, colcon_install, tmp_path, bag30):
     cfg = colcon_install / 'ship_ident' / 'share' / 'ship_ident' / 'config' / 'player.yaml'
     assert cfg.is_file()
