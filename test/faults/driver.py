@@ -233,6 +233,14 @@ class Runner:
         self.errors = []
         self.phase_idx = -1
         self.rng = random.Random(plan.get('seed', 0))
+        # a fixed model (the predictor's): what it must predict for each good state, given the rudder
+        # held when the state was published (the previous sample's: the rudder follows the state)
+        self.reference = None
+        if plan.get('reference_model'):
+            from ship_ident.model_io import load_model
+            self.reference = load_model(plan['reference_model'])[0]
+        self.expected = defaultdict(dict)     # phase -> {stamp key of the prediction: (x, y, wz) FLU}
+        self.held_rudder = None
 
     # -- messages ------------------------------------------------------------------------------
     def next_sample(self):
@@ -263,6 +271,12 @@ class Runner:
         m.twist.twist.linear.x, m.twist.twist.linear.y, m.twist.twist.angular.z = float(s.u), -float(s.v), -float(s.r)
         return m
 
+    def _expect(self, key, s):
+        if self.reference is None or self.held_rudder is None:
+            return
+        p = np.asarray(self.reference.predict(np.array([s.u, s.v, s.r, self.held_rudder])), dtype=float).reshape(3)
+        self.expected[self.phase_idx][key + _key(self.dt_ns)] = (p[0], -p[1], -p[2])
+
     def pub(self, topic, msg, qos, kind):
         self.node.pubs[(topic, qos)].publish(msg)
         self.sent[kind] += 1
@@ -276,11 +290,13 @@ class Runner:
             self.truth[self.phase_idx][key] = (m.twist.linear.x, m.twist.linear.y, m.twist.angular.z)
             self.pub_ns[self.phase_idx][key] = time.time_ns()
             self.pub('state', m, qos, 'good_state')
+            self._expect(key, s)
             self.history.append(m)
             if len(self.history) > 100:
                 del self.history[:50]
         if rudder:
             self.pub('rudder', Float64(data=float(s.delta)), qos, 'good_rudder')
+            self.held_rudder = float(s.delta)
         if odom:
             self.pub('odom', self.odom_msg(s, stamp_ns), qos, 'good_odom')
         return s, stamp_ns
@@ -377,7 +393,9 @@ class Runner:
                 self.truth[i][key] = (m.twist.linear.x, m.twist.linear.y, m.twist.angular.z)
                 self.pub_ns[i][key] = time.time_ns()
                 self.pub('state', m, qos, 'state_bad_unused_fields')
+                self._expect(key, s)
                 self.pub('rudder', Float64(data=float(s.delta)), qos, 'good_rudder')
+                self.held_rudder = float(s.delta)
                 if self.odom:
                     self.pub('odom', self.odom_msg(s, stamp_ns), qos, 'good_odom')
         elif kind == 'bad_rudder':
@@ -515,7 +533,7 @@ class Runner:
         persistence's, and the lag from the state's publication to the prediction's. A prediction
         belongs to the phase that sent its state: the phase being sent when it arrived, or the one
         before (stamps may repeat across phases after a jump back, never within one)."""
-        by_phase = defaultdict(lambda: {'n': 0, 'nonfinite': 0, 'err': [], 'pers': [], 'lag_ms': []})
+        by_phase = defaultdict(lambda: {'n': 0, 'nonfinite': 0, 'err': [], 'pers': [], 'lag_ms': [], 'ref': []})
         dtk = _key(self.dt_ns)
         for key, x, y, wz, src, _, arrived in preds:
             state_key = key - dtk
@@ -528,6 +546,9 @@ class Runner:
             if ph is None:
                 continue
             b['lag_ms'].append((src - self.pub_ns[ph][state_key]) * 1e-6)
+            ref = self.expected.get(ph, {}).get(key)
+            if ref is not None:
+                b['ref'].append(float(np.max(np.abs(np.array([x, y, wz]) - ref))))
             nxt = self.truth[ph].get(key)
             if nxt is None:
                 continue
@@ -537,6 +558,10 @@ class Runner:
         out = {}
         for ph, b in by_phase.items():
             r = {'predictions': b['n'], 'nonfinite': b['nonfinite'], 'matched': len(b['err'])}
+            if b['ref']:
+                a = np.asarray(b['ref'])
+                r['reference'] = {'n': int(a.size), 'max_abs_dev': float(a.max()),
+                                  'fraction_equal': float(np.mean(a <= 1e-9))}
             if len(b['err']) >= 5:
                 e = np.sqrt(np.mean(np.square(b['err']), axis=0))
                 pe = np.sqrt(np.mean(np.square(b['pers']), axis=0))

@@ -68,9 +68,10 @@ class Proc:
         return self.stop(signal.SIGKILL, 10.0)
 
     def cleanup(self):
-        """Kill the process and whatever of its children outlived it (after the checks on them)."""
+        """Stop the process (SIGINT, then SIGKILL after 10 s: a SIGKILLed DDS participant can leave a
+        stale shared-memory port behind) and kill whatever of its children outlived it."""
         if self.alive():
-            self.kill()
+            self.stop(signal.SIGINT, 10.0)
         for k in self.kids:
             if pid_alive(k):
                 try:
@@ -162,8 +163,8 @@ def finish_driver(proc, timeout=300.0):
     try:
         proc.p.wait(timeout=timeout)
     except subprocess.TimeoutExpired:
-        proc.kill()
-    proc.stop()
+        pass
+    proc.stop(signal.SIGINT, 10.0)
     assert proc.out.exists(), f'driver wrote nothing:\n{proc.text()[-3000:]}'
     res = json.loads(proc.out.read_text())
     res['_driver_rc'] = proc.p.returncode

@@ -115,7 +115,7 @@ def stream(ros_executable, colcon_install, tmp_path_factory):
         trainer_gone = wait_gone(kids, 10)
     finally:
         if node.alive():
-            node.kill()
+            node.stop(signal.SIGINT, 10)
     res['_node_rc'] = rc
     res['_node_alive_at_end'] = alive_at_end
     res['_trainer_gone'] = trainer_gone
@@ -399,7 +399,7 @@ def test_signal_shuts_down_cleanly_and_saves(ros_executable, colcon_install, tmp
     finally:
         for p in (sim, node):
             if p.alive():
-                p.kill()
+                p.stop(signal.SIGINT, 10)
 
 
 def _readonly(path: Path):
@@ -479,7 +479,7 @@ def test_unwritable_model_dir_reported_and_node_keeps_predicting(ros_executable,
     finally:
         for p in (sim, node):
             if p.alive():
-                p.kill()
+                p.stop(signal.SIGINT, 10)
         undo()
 
 
@@ -601,4 +601,4 @@ def test_sigkill_at_random_moments_and_during_saves(ros_executable, colcon_insta
     finally:
         for p in [sim] + ([node] if 'node' in locals() else []):
             if p.alive():
-                p.kill()
+                p.stop(signal.SIGINT, 10)

@@ -164,7 +164,7 @@ def test_player_publishes_nothing_bad_from_bad_content(ros_executable, colcon_in
         obs.p.wait(70)
     finally:
         if obs.alive():
-            obs.kill()
+            obs.stop(signal.SIGINT, 10)
     assert pl.returncode == 0 and 'Traceback' not in pl.stderr, pl.stdout + pl.stderr
     rec = json.loads(out.read_text())
     st = rec['state']
@@ -201,7 +201,7 @@ def test_signal_during_replay_stops_cleanly(ros_executable, colcon_install, bad_
         rc = node.stop(sig, 20)
     finally:
         if node.alive():
-            node.kill()
+            node.stop(signal.SIGINT, 10)
     assert 'replaying' in node.text() and rc == 0 and 'Traceback' not in node.text(), node.text()[-3000:]
 
 

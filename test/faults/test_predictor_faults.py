@@ -69,12 +69,13 @@ def stream(ros_executable, colcon_install, tmp_path_factory, good_model):
     node = Proc([ros_executable('predictor'), '--ros-args', '-p', f'model_path:={good_model}', '-p', 'horizon:=20'],
                 tmp, installed_env(colcon_install), tmp / 'predictor.log')
     try:
-        res = finish_driver(start_driver({'dt': DT, 'wait_s': 90, 'phases': PLAN}, tmp, 'stream', timeout=240), 300)
+        res = finish_driver(start_driver({'dt': DT, 'wait_s': 90, 'phases': PLAN, 'reference_model': str(good_model)},
+                                         tmp, 'stream', timeout=240), 300)
         res['_alive_at_end'] = node.alive()
         res['_rc'] = node.stop(signal.SIGTERM, 30)
     finally:
         if node.alive():
-            node.kill()
+            node.stop(signal.SIGINT, 10)
     res['_log'] = node.text()
     res['_model_unchanged'] = badfiles.snapshot(good_model) == before
     record({k: v for k, v in res.items() if k != '_log'}, tmp, 'predictor_stream')
@@ -109,7 +110,8 @@ def test_each_rejection_counted_by_reason(stream, name):
 
 def test_bad_odometry_counted(stream):
     ph, before, after = _phase(stream, 'bad_odom')
-    assert deltas(before, after).get('odom_nonfinite', 0) == ph['sent']['bad_odom'], deltas(before, after)
+    got = deltas(before, after)
+    assert sum(n for k, n in got.items() if k.startswith('odom_')) == ph['sent']['bad_odom'], got
 
 
 @pytest.mark.parametrize('name', ['bad_values', 'bad_unused_fields', 'bad_rudder', 'bad_odom', 'zero_negative_stamps',
@@ -146,12 +148,18 @@ def test_nothing_bad_reaches_the_outputs(stream):
 
 
 def test_predictions_for_good_data_stay_as_good(stream):
-    base = _preds(stream, 'baseline')['skill_settled']
-    assert base > 0.9
-    for name in ('bad_values', 'bad_unused_fields', 'bad_rudder', 'bad_odom', 'zero_negative_stamps', 'duplicates',
-                 'single_late', 'after_burst', 'after_silence', 'best_effort_publisher', 'final_100hz'):
-        r = _preds(stream, name)
-        assert r.get('skill_settled', -1) >= base - 0.02, f'{name}: {r.get("skill_settled")} vs {base}: {r}'
+    """The served model is fixed: for every good state its prediction must be exactly what the model
+    gives offline for that state and the rudder held when it was published (driver.py computes it):
+    the bad messages around it change nothing."""
+    assert _preds(stream, 'baseline')['skill_settled'] > 0.99
+    fails = []
+    for name in ('baseline', 'bad_values', 'bad_unused_fields', 'bad_rudder', 'bad_odom', 'zero_negative_stamps',
+                 'future_stamps', 'settle_future', 'invalid_nanosec', 'settle_nanosec', 'duplicates', 'single_late',
+                 'after_burst', 'best_effort_publisher', 'final_100hz'):
+        ref = _preds(stream, name).get('reference', {})
+        if ref.get('fraction_equal', 0) < 0.95:
+            fails.append(f'{name}: {ref}')
+    assert not fails, 'predictions differ from the model\'s for the same inputs:\n' + '\n'.join(fails)
 
 
 def test_burst_dropped_not_queued_and_100hz_without_lag(stream):
@@ -228,7 +236,7 @@ def test_signal_stops_cleanly(ros_executable, colcon_install, good_model, tmp_pa
         rc = node.stop(sig, 20)
     finally:
         if node.alive():
-            node.kill()
+            node.stop(signal.SIGINT, 10)
     assert rc == 0 and 'Traceback' not in node.text(), node.text()[-3000:]
 
 

@@ -78,7 +78,7 @@ def test_overload_reported_once_and_stays_responsive(ros_executable, colcon_inst
         assert time.monotonic() - t0 < 10.0
     finally:
         if node.alive():
-            node.kill()
+            node.stop(signal.SIGINT, 10)
     log = node.text()
     assert rc == 0 and 'Traceback' not in log, log[-2000:]
     assert log.count('cannot keep') == 1, log[-2000:]
