@@ -529,7 +529,7 @@ def spin_until_signalled(node, stop, on_error):
     Unable to convert call argument '0' to Python object`` from ``take_message`` when a message cannot
     be converted) is passed to ``on_error`` and spinning goes on: one bad message must not end a node
     that runs for weeks."""
-    executor = SingleThreadedExecutor()
+    executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
     try:
         while not stop:

@@ -201,3 +201,35 @@ def test_corrupt_model_path_is_refused_not_overwritten(ros_executable, colcon_in
                        env=installed_env(colcon_install), capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and 'cannot resume from' in p.stderr, p.stderr
     assert (d / 'metadata.json').read_text() == '{garbage'
+
+
+_SURVIVOR = r"""
+import json, sys
+import rclpy
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from ship_ident.ros.identifier_node import spin_until_signalled
+rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+node = Node('survivor')
+calls, stop, errors = [], [], []
+def tick():
+    calls.append(1)
+    if len(calls) in (1, 2):   # what rclpy raised in take_message in a full-suite run
+        raise RuntimeError("Unable to convert call argument '0' to Python object")
+    if len(calls) >= 5:
+        stop.append('done')
+node.create_timer(0.01, tick)
+spin_until_signalled(node, stop, errors.append)
+print(json.dumps({'calls': len(calls), 'errors': [str(e) for e in errors]}))
+node.destroy_node()
+rclpy.try_shutdown()
+"""
+
+
+def test_spin_loop_survives_exceptions_from_the_executor(tmp_path):
+    """The nodes' spin loop counts an exception raised while taking or handling a message and spins on."""
+    p = subprocess.run([sys.executable, '-c', _SURVIVOR], cwd=tmp_path, env=ros_env(), capture_output=True,
+                       text=True, timeout=60)
+    assert p.returncode == 0, p.stderr[-2000:]
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert r['calls'] >= 5 and len(r['errors']) == 2 and 'Unable to convert' in r['errors'][0], r
