@@ -63,6 +63,7 @@ exactly instead (see :mod:`ship_ident.learning.rls`). Nothing is published befor
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import queue
@@ -577,6 +578,12 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
         if initial is not None:
             cfg, tensors = initial
             method = method_class(method_name).from_state(cfg, tensors)
+            # the online learning-rate floor applies to a resumed model too (one saved with a floor of
+            # 0 whose schedule has run out would otherwise never adapt again)
+            hp0 = getattr(method, 'hp', None)
+            if 'lr_final_fraction' in hyperparameters and dataclasses.is_dataclass(hp0) \
+                    and hasattr(hp0, 'lr_final_fraction'):
+                method.hp = dataclasses.replace(hp0, lr_final_fraction=float(hyperparameters['lr_final_fraction']))
         else:
             method = fresh()
         warm = initial is not None

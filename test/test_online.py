@@ -431,3 +431,22 @@ def test_worker_exits_when_its_parent_is_killed(tmp_path):
     if not gone:
         os.kill(wpid, signal.SIGKILL)
     assert gone, 'the training worker outlived its parent'
+
+
+def test_resumed_agent_gets_the_online_learning_rate_floor():
+    import torch
+    torch.set_num_threads(1)
+    from ship_ident.learning.per_ddpg import PerDdpg
+    rng = np.random.default_rng(0)
+    m = PerDdpg(seed=0, warmup=20, lr_final_fraction=0.0, hidden=16, batch_size=8)
+    for _ in range(40):
+        s = np.array([8, 0.1, 0.001, 0.1]) + rng.normal(size=4) * 0.01
+        m.observe(s, s)
+    tr = Trainer('per-ddpg', initial=m.get_state(), hyperparameters={'lr_final_fraction': 0.1}, mode='thread',
+                 warmup=20)
+    try:
+        got = tr.request_state(timeout=20.0)
+        assert got is not None
+        assert got[0]['hyperparameters']['lr_final_fraction'] == pytest.approx(0.1)
+    finally:
+        tr.stop()
