@@ -8,7 +8,7 @@ Starts, each in its own process:
 * ``simulator``: the Mariner, random rudder steps (it keeps exciting the ship for any duration),
   10 Hz simulated, ``--rtf`` times faster than real time (10 = 100 states per wall second);
 * ``identifier``: the defaults (per-ddpg training in its worker process, rls beside it), saving its
-  model every 30 s into a temporary directory;
+  model every 30 s (less in short runs) into a temporary directory;
 * ``predictor`` (unless ``--no-predictor``): serving the identifier's model once the first save
   exists, its prediction remapped to ``/ship/served_prediction``;
 * the fault injector: test/faults/driver.py with an ``inject`` phase for the whole run: NaN/Inf and
@@ -18,7 +18,7 @@ Starts, each in its own process:
 and monitors them from this process: every ``--every`` seconds a line with each node's resident
 memory (RSS of the process and its children, i.e. the training worker too) and CPU since the last
 line, the states published, the predictions out of each node, the identifier's rejections by reason
-and its replay-buffer fill. At the end: the RSS slope of each node over the second half of the run
+and its replay-buffer fill. At the end: the RSS slope of each node over the second half of its run
 (MB per minute, least squares) and its growth over that half; memory is called bounded when the
 growth is below max(20 MB, 10 %). ``--json`` writes every sample and the verdict.
 
@@ -197,8 +197,9 @@ def main(argv=None):
 
     print(f'soak: {args.minutes:g} min, simulator at {args.rtf:g}x (Mariner, random maneuver, 10 Hz), '
           f'{args.inject_rate:g} bad messages/s, ROS_DOMAIN_ID {os.environ["ROS_DOMAIN_ID"]}, logs in {work}', flush=True)
+    save_s = max(5.0, min(30.0, duration / 8))
     start('identifier', _exe(args.install, 'identifier') + ['--ros-args', '-p', f'model_path:={model}',
-                                                            '-p', 'save_period_s:=30.0'])
+                                                            '-p', f'save_period_s:={save_s:g}'])
     start('simulator', _exe(args.install, 'simulator') + ['--ros-args', '-p', 'maneuver:=random', '-p', 'seed:=3',
                                                           '-p', f'real_time_factor:={args.rtf}', '-p', 'log_period_s:=0.0',
                                                           '-p', 'publish_clock:=false'])
@@ -256,10 +257,13 @@ def main(argv=None):
                       f' (identifier) {counts["predictor_predictions"]} (predictor) | buffer {row["buffer_fill"]}/'
                       f'{row["buffer_size"]} | rejected: {bad or "-"}', flush=True)
             time.sleep(0.2)
-        # verdict: RSS over the second half
-        half = [s for s in samples if s['t'] >= duration / 2]
+        # verdict: RSS over the second half of each node's life (the predictor starts later)
         for name in ('simulator', 'identifier', 'predictor'):
-            pts = [(s['t'], s['nodes'][name]['rss_mb']) for s in half if name in s['nodes']]
+            mine = [s for s in samples if name in s['nodes']]
+            if not mine:
+                continue
+            t_mid = (mine[0]['t'] + mine[-1]['t']) / 2
+            pts = [(s['t'], s['nodes'][name]['rss_mb']) for s in mine if s['t'] >= t_mid]
             if len(pts) < 2:
                 continue
             ts, ys = zip(*pts)
@@ -273,7 +277,7 @@ def main(argv=None):
         verdict['_counts'] = counts
         verdict['_rejections'] = samples[-1]['rejections'] if samples else {}
         verdict['_buffer'] = [samples[-1]['buffer_fill'], samples[-1]['buffer_size']] if samples else None
-        print('soak: memory over the second half of the run:')
+        print('soak: memory over the second half of each node\'s run:')
         for name, v in verdict.items():
             if name.startswith('_'):
                 continue

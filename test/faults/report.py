@@ -25,8 +25,9 @@ def _fmt_sent(sent):
 
 
 def stream_table(res, node):
+    last = 'skill vs persistence' if node == 'identifier' else 'predictions = the model\'s own for the same input'
     rows = ['| phase | bad messages sent | good states | node did (counters moved) | good data lost | predictions '
-            '| skill vs persistence |', '|---|---|---|---|---|---|---|']
+            f'| {last} |', '|---|---|---|---|---|---|---|']
     prev = res.get('diag_before')
     for i, ph in enumerate(res['phases']):
         d = ph['diag']
@@ -43,10 +44,13 @@ def stream_table(res, node):
         if 'diagnostics_during' in ph['notes']:
             did += f' ({ph["notes"]["diagnostics_during"]} /diagnostics during the silence)'
         skill = bp.get('skill_settled', bp.get('skill'))
+        quality = '%.4f' % skill if skill is not None else '—'
+        if node == 'predictor':
+            ref = bp.get('reference')
+            quality = f'{100 * ref["fraction_equal"]:.0f} %' if ref else '—'
         rows.append(f'| {ph["name"]} | {_fmt_sent(ph["sent"])} | {n_good} | {did} | '
                     f'{lost if n_good else "—"} | {bp.get("predictions", 0)}'
-                    f'{" (" + str(bp["nonfinite"]) + " non-finite)" if bp.get("nonfinite") else ""} | '
-                    f'{"%.4f" % skill if skill is not None else "—"} |')
+                    f'{" (" + str(bp["nonfinite"]) + " non-finite)" if bp.get("nonfinite") else ""} | {quality} |')
         prev = d
     extra = [f'predictions received: reliable {res["predictions"].get("reliable", 0)}, best effort '
              f'{res["predictions"].get("best_effort", 0)}, transient-local (incompatible) '

@@ -25,7 +25,8 @@ def test_short_soak_memory_bounded(colcon_install, tmp_path):
     record(res, tmp_path, 'soak_short')
     text = p.stdout + p.stderr
     assert p.returncode == 0, text[-3000:]
-    assert all(res['alive_at_end'].values()), (res['alive_at_end'], text[-3000:])
+    # (the injector ends 15 s before the others by design)
+    assert all(v for k, v in res['alive_at_end'].items() if k != 'injector'), (res['alive_at_end'], text[-3000:])
     assert not any(res['tracebacks'].values()), res['tracebacks']
     assert res['exit_status'].get('identifier') == 0 and res['exit_status'].get('simulator') == 0, res['exit_status']
     v = res['verdict']
