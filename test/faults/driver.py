@@ -9,7 +9,7 @@ listens on /ship/prediction (three subscriptions: reliable, best effort, and an 
 reliable + transient-local one) and /diagnostics.
 
 The good data come from the Mariner (or USV) core simulator (:class:`ship_ident.maneuvers.ManeuverRun`),
-published with stamps ``k * dt`` (+ a shift) at ``rate_hz`` wall samples per second. The bad values
+published in the simulator's order (rudder, state, odom) with stamps ``k * dt`` (+ a shift) at ``rate_hz`` wall samples per second. The bad values
 are drawn with hypothesis (``st.floats(..., allow_subnormal=False)``, a fixed seed per phase) so
 that every field sees NaN, +-Inf, huge and just-beyond-the-limit values.
 
@@ -30,7 +30,7 @@ Phase kinds (every phase takes ``name``, ``rate_hz`` (wall samples/s, default 10
                     limit), stamped between samples; expected rejections ``nonfinite``/``out_of_range``
 ``bad_unused``      ``n`` good samples whose unused fields (linear.z, angular.x, angular.y) are bad;
                     these must not disturb anything (no rejection needed, no NaN out)
-``bad_rudder``      ``n`` good samples, each followed (after its good rudder) by a bad rudder value:
+``bad_rudder``      ``n`` good samples with a bad rudder value between the good rudder and the state:
                     a state paired with it would be corrupt; expected ``rudder_nonfinite``/``_out_of_range``
 ``bad_odom``        ``n`` good samples (state, rudder), each with an odom full of bad values
 ``bad_stamps``      ``n`` good samples, each followed by a state with a bad stamp (``variants``: zero,
@@ -234,7 +234,7 @@ class Runner:
         self.phase_idx = -1
         self.rng = random.Random(plan.get('seed', 0))
         # a fixed model (the predictor's): what it must predict for each good state, given the rudder
-        # held when the state was published (the previous sample's: the rudder follows the state)
+        # held when the state was published (the rudder is published before the state: its own sample's)
         self.reference = None
         if plan.get('reference_model'):
             from ship_ident.model_io import load_model
@@ -281,9 +281,17 @@ class Runner:
         self.node.pubs[(topic, qos)].publish(msg)
         self.sent[kind] += 1
 
-    def send_good(self, qos='reliable', state=True, rudder=True, odom=None, sample=None):
+    def send_good(self, qos='reliable', state=True, rudder=True, odom=None, sample=None, before_state=None):
+        """One good sample as the simulator publishes it: rudder, state, odom (b4c8ba8: the rudder in
+        force at t_k goes out before the state sampled at t_k). ``before_state()`` runs between the
+        rudder and the state (a bad rudder there is what the state would be paired with)."""
         s, stamp_ns = self.next_sample() if sample is None else sample
         odom = self.odom if odom is None else odom
+        if rudder:
+            self.pub('rudder', Float64(data=float(s.delta)), qos, 'good_rudder')
+            self.held_rudder = float(s.delta)
+        if before_state is not None:
+            before_state()
         if state:
             m = self.state_msg(s, stamp_ns)
             key = _key(stamp_ns)
@@ -294,9 +302,6 @@ class Runner:
             self.history.append(m)
             if len(self.history) > 100:
                 del self.history[:50]
-        if rudder:
-            self.pub('rudder', Float64(data=float(s.delta)), qos, 'good_rudder')
-            self.held_rudder = float(s.delta)
         if odom:
             self.pub('odom', self.odom_msg(s, stamp_ns), qos, 'good_odom')
         return s, stamp_ns
@@ -390,19 +395,19 @@ class Runner:
                 m = self.state_msg(s, stamp_ns)
                 m.twist.linear.z, m.twist.angular.x, m.twist.angular.y = vals[3 * j:3 * j + 3]
                 key = _key(stamp_ns)
+                self.pub('rudder', Float64(data=float(s.delta)), qos, 'good_rudder')
+                self.held_rudder = float(s.delta)
                 self.truth[i][key] = (m.twist.linear.x, m.twist.linear.y, m.twist.angular.z)
                 self.pub_ns[i][key] = time.time_ns()
                 self.pub('state', m, qos, 'state_bad_unused_fields')
                 self._expect(key, s)
-                self.pub('rudder', Float64(data=float(s.delta)), qos, 'good_rudder')
-                self.held_rudder = float(s.delta)
                 if self.odom:
                     self.pub('odom', self.odom_msg(s, stamp_ns), qos, 'good_odom')
         elif kind == 'bad_rudder':
             vals = draw(bad_float(LIMITS['rudder']), n, seed)
             for j in self.paced(n, rate):
-                self.send_good(qos)
-                self.pub('rudder', Float64(data=vals[j]), qos, 'bad_rudder')
+                # good rudder k, then the bad one, then state k: paired with the bad one if it were taken
+                self.send_good(qos, before_state=lambda x=vals[j]: self.pub('rudder', Float64(data=x), qos, 'bad_rudder'))
                 expect['rudder_' + expected_value_reason(vals[j])] += 1
         elif kind == 'bad_odom':
             vals = draw(any_bad_float(), 8 * n, seed)

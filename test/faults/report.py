@@ -1,6 +1,6 @@
 """Markdown tables of the fault suite's stream runs, for docs/hardening.md.
 
-    .venv/bin/python test/faults/report.py [results/faults]
+    .venv/bin/python test/faults/report.py [--doc docs/hardening.md] [results/faults]
 
 Reads the driver summaries the tests keep (``identifier_stream.json``, ``predictor_stream.json``,
 ``soak_short.json`` under results/faults/) and prints, per node, one row per phase: what was sent
@@ -66,7 +66,7 @@ def stream_table(res, node):
 
 def soak_table(res):
     v = res['verdict']
-    rows = ['| node | RSS first half end (MB) | RSS at end (MB) | peak (MB) | slope, 2nd half (MB/min) | bounded |',
+    rows = ['| node | RSS at the start of the 2nd half (MB) | RSS at the end (MB) | peak (MB) | slope, 2nd half (MB/min) | bounded |',
             '|---|---|---|---|---|---|']
     for name in ('simulator', 'identifier', 'predictor'):
         if name in v:
@@ -81,18 +81,43 @@ def soak_table(res):
             + ', '.join(f'{k} {n}' for k, n in sorted(rej.items())) + '\n')
 
 
-def main():
-    d = Path(sys.argv[1]) if len(sys.argv) > 1 else HERE.parents[1] / 'results' / 'faults'
+def tables(d):
+    out = {}
     for name, node in (('identifier_stream', 'identifier'), ('predictor_stream', 'predictor')):
         f = d / f'{name}.json'
         if f.exists():
-            print(f'### {node}\n')
-            print(stream_table(json.loads(f.read_text()), node))
-    for name in ('soak_short', 'soak_long'):
+            out[node] = stream_table(json.loads(f.read_text()), node)
+    for name in ('soak_long', 'soak_short'):
         f = d / f'{name}.json'
         if f.exists():
-            print(f'### {name}\n')
-            print(soak_table(json.loads(f.read_text())))
+            out.setdefault('soak', '')
+            res = json.loads(f.read_text())
+            out['soak'] += f'**{res["minutes"]:g} minute(s)** ({name}):\n\n' + soak_table(res) + '\n'
+    return out
+
+
+def fill(doc: Path, d: Path):
+    """Replace the text between ``<!-- KEY -->`` and ``<!-- /KEY -->`` in ``doc`` (KEY: identifier,
+    predictor, soak) with the tables."""
+    import re
+    text = doc.read_text()
+    for key, table in tables(d).items():
+        text = re.sub(rf'(<!-- {key} -->\n).*?(<!-- /{key} -->)', lambda m: m.group(1) + table + m.group(2), text,
+                      flags=re.S)
+    doc.write_text(text)
+
+
+def main():
+    args = sys.argv[1:]
+    doc = None
+    if args[:1] == ['--doc']:
+        doc, args = Path(args[1]), args[2:]
+    d = Path(args[0]) if args else HERE.parents[1] / 'results' / 'faults'
+    if doc is not None:
+        fill(doc, d)
+        return
+    for key, table in tables(d).items():
+        print(f'### {key}\n\n{table}')
 
 
 if __name__ == '__main__':
