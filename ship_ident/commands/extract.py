@@ -56,9 +56,12 @@ def register(sub):
 
 def run(args):
     from ship_ident.bagio.estimate import extract
-    from ship_ident.data import write_csv
+    from ship_ident.data import DataError, write_csv
     res = extract(args.bag, settings_from_args(args), causal=args.causal)
-    write_csv(args.out, res.traj)
+    try:
+        write_csv(args.out, res.traj)
+    except OSError as exc:              # a directory, a read-only or impossible place: one line, exit 2
+        raise DataError(f'{args.out}: cannot write the CSV: {exc.strerror or exc}') from None
     if not args.quiet:
         print(f'{args.bag} -> {args.out}: {res.summary()}')
     return 0

@@ -70,10 +70,13 @@ def make_bag(ship='usv', maneuver='zigzag', angle=15.0, heading=None, duration=1
     idx = np.arange(0, len(truth_hi), int(round(step)))
     truth = type(truth_hi).from_array(truth_hi.to_array()[idx], source=truth_hi.source)
     if truth_path:
-        write_csv(truth_path, truth)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(truth_path, 0o666 & ~umask)      # the temporary file's 0600 would stay otherwise
+        try:
+            write_csv(truth_path, truth)
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(truth_path, 0o666 & ~umask)      # the temporary file's 0600 would stay otherwise
+        except OSError as exc:
+            raise MakeBagError(f'{truth_path}: cannot write the truth CSV: {exc.strerror or exc}') from None
     return path, truth, samples
 
 

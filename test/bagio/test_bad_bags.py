@@ -223,3 +223,12 @@ def test_a_stamp_far_in_the_future_is_rejected_not_blocking(tmp_path, usv_truth_
     assert not any('not increasing' in k for k in res.rejected)
     err = errors_vs_truth(res.traj, usv_truth_hi)
     assert err["u"] < 0.05 and err["v"] < 0.05 and len(res.traj) == 601
+
+
+def test_extract_to_an_unwritable_place_is_one_line(tmp_path, usv_messages, capsys):
+    bag = write_messages(tmp_path / 'b', usv_messages[:3000])
+    (tmp_path / 'adir').mkdir()
+    rc = cli.main(['extract', '--bag', str(bag), '--out', str(tmp_path / 'adir'), '--quiet'])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count('\n') == 1 and 'cannot write the CSV' in err and 'Traceback' not in err, err
+    assert (tmp_path / 'adir').is_dir() and not os.listdir(tmp_path / 'adir')
