@@ -85,6 +85,7 @@ NODE_NAME = 'player'
 _MIN_TIMER_PERIOD_S = 0.002
 _MAX_LAG_S = 1.0
 _ACK_TIMEOUT_S = 2.0
+_MAX_CALLBACK_S = 0.05          # one pacing callback publishes for at most about this long (wall)
 _FAST_ACK_EVERY = 20
 _LOOP_GAP_NS = NS
 
@@ -369,9 +370,15 @@ class PlayerNode(Node):
                 horizon = self._t0
             budget = None
         sent = 0
+        events = 0
         while not self.finished.done():
             t = self._event_time()
             if horizon is not None and t > horizon:
+                break
+            # a bounded callback (the executor, signals and parameter changes are served at least
+            # every _MAX_CALLBACK_S); what is left is due at the next wake-up
+            events += 1
+            if events % 32 == 0 and time.monotonic() - now > _MAX_CALLBACK_S:
                 break
             kind = self._next[1]
             if budget is not None and kind == 1:

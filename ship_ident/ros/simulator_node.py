@@ -108,6 +108,7 @@ PARAMETERS = (
 _MIN_TIMER_PERIOD_S = 0.002     # the pacing timer never wakes more often than this
 _MAX_LAG_S = 1.0                # behind by more than this (wall): continue from now, do not burst
 _ACK_TIMEOUT_S = 2.0            # at the end, wait at most this long for subscribers' acknowledgements
+_MAX_CALLBACK_S = 0.05          # one pacing callback publishes for at most about this long (wall)
 
 
 def _stamp(t: float) -> Time:
@@ -219,9 +220,14 @@ class SimulatorNode(Node):
                 self._lag_warned = True
             self._anchor(now)
             due = self.published + 1
+        first = self.published
         while self.published < due:
             self._publish(self.run.step())
             self.published += 1
+            # a bounded callback: the executor (and with it a SIGINT/SIGTERM or a parameter change)
+            # is served at least every _MAX_CALLBACK_S; what is left is due at the next wake-up
+            if (self.published - first) % 32 == 0 and time.monotonic() - now > _MAX_CALLBACK_S:
+                break
         if self.n_total is not None and self.published >= self.n_total:
             self.destroy_timer(self._timer)
             self._timer = None
