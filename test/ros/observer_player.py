@@ -68,9 +68,16 @@ def main():
             if all(len(node.rec[k]) >= args.count for k in ('state', 'rudder', 'odom')):
                 complete = True
                 break
-        end = time.monotonic() + 0.5          # drain raw messages still queued behind the last sample
-        while time.monotonic() < end:
+        # drain the raw messages still queued behind the last sample: until none has arrived for
+        # 0.5 s (a loaded machine delivers late), at most 10 s
+        cap = time.monotonic() + 10.0
+        quiet_until = time.monotonic() + 0.5
+        last = sum(len(v) for v in node.rec.values())
+        while time.monotonic() < min(quiet_until, cap):
             rclpy.spin_once(node, timeout_sec=0.02)
+            n = sum(len(v) for v in node.rec.values())
+            if n != last:
+                last, quiet_until = n, time.monotonic() + 0.5
     finally:
         with open(args.out, 'w') as f:
             json.dump(node.rec, f)
