@@ -75,7 +75,7 @@ def test_overload_reported_once_and_stays_responsive(ros_executable, colcon_inst
         time.sleep(2.0)
         t0 = time.monotonic()
         rc = node.stop(signal.SIGINT, 15)
-        assert time.monotonic() - t0 < 20.0, 'SIGINT under overload took too long'
+        assert time.monotonic() - t0 < 10.0, 'SIGINT under overload took too long'
     finally:
         if node.alive():
             node.stop(signal.SIGINT, 10)
