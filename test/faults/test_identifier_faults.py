@@ -589,10 +589,10 @@ def test_sigkill_at_random_moments_and_during_saves(ros_executable, colcon_insta
                              (model / 'metadata.json').stat().st_mtime > t_saved, 30), node.text()[-3000:]
         assert killed_in_save >= 1, 'never caught a save in progress'
         # the last restart predicts at once, as well as a trained model does
-        rec = _observe(tmp_path, 'after_kills', ['published>100'], timeout=60, domain=dom)
+        rec = _observe(tmp_path, 'after_kills', ['published>100', 'rls.n>50'], timeout=60, domain=dom)
         assert rec['ok'], rec.get('diagnostics', [])[-1:]
         d = rec['diagnostics'][-1]
-        assert float(d['rls.skill']) > 0.9 and d['agent_status'] in ('resumed', 'training'), d
+        assert float(d.get('rls.skill', 'nan')) > 0.9 and d['agent_status'] in ('resumed', 'training'), d
         assert 'Traceback' not in node.text()
         kids = children(node.pid)
         assert node.stop(signal.SIGINT, 40) == 0, node.text()[-3000:]
