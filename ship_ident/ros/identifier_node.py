@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import sys
 import threading
 import time
@@ -56,12 +55,9 @@ from collections import deque
 
 import numpy as np
 
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -73,7 +69,7 @@ from std_srvs.srv import Trigger
 from ship_ident.errors import ShipIdentError
 from ship_ident.online import OnlineConfig, OnlineIdentifier
 from ship_ident.ros import conversions as cv
-from ship_ident.ros import params
+from ship_ident.ros import params, runtime
 
 NODE_NAME = 'identifier'
 AGENTS = ('per-ddpg', 'per-ddpg-faithful', 'ddpg', 'none')
@@ -90,15 +86,6 @@ def _json_object(text):
         return f'not valid JSON: {exc}'
     if not isinstance(v, dict):
         return 'must be a JSON object, e.g. {"buffer_size": 100000}'
-    return None
-
-
-def _model_dir(text):
-    if '\x00' in text:
-        return 'a path cannot contain NUL'
-    path = os.path.expanduser(text)
-    if text and os.path.exists(path) and not os.path.isdir(path):
-        return f'{text} exists and is not a directory'
     return None
 
 
@@ -123,7 +110,7 @@ PARAMETERS = (
                      'samples)', range=(0.9, 1.0), read_only=True),
     params.ParamSpec('model_path', '', 'model directory to save to (every save_period_s and on shutdown) '
                      'and to resume from when it exists; RLS goes to <model_path>-rls; empty = do not save',
-                     read_only=True, check=_model_dir,
+                     read_only=True, check=runtime.model_dir_check,
                      constraints='a directory path (created when saving; empty = do not save)'),
     params.ParamSpec('save_period_s', 60.0, 'wall seconds between saves (with model_path)',
                      range=(1.0, 86400.0), read_only=True),
@@ -522,83 +509,19 @@ class IdentifierNode(Node):
         self.core.close()
 
 
-def spin_until_signalled(node, stop, on_error):
-    """Spin ``node`` until ``stop`` (a list the signal handlers append to) is non-empty.
-
-    An exception raised while the executor takes or handles a message (e.g. rclpy's ``RuntimeError:
-    Unable to convert call argument '0' to Python object`` from ``take_message`` when a message cannot
-    be converted) is passed to ``on_error`` and spinning goes on: one bad message must not end a node
-    that runs for weeks."""
-    executor = SingleThreadedExecutor(context=node.context)
-    executor.add_node(node)
+def _finish(node):
+    """Final save on shutdown; a save problem never loses the shutdown."""
     try:
-        while not stop:
-            try:
-                executor.spin_once(timeout_sec=0.1)
-            except (KeyboardInterrupt, ExternalShutdownException):
-                raise
-            except ShipIdentError:
-                raise
-            except Exception as exc:       # noqa: BLE001 - counted and logged, the node stays up
-                on_error(exc)
-    finally:
-        executor.shutdown(timeout_sec=1.0)
-
-
-def install_stop_handlers():
-    """SIGINT/SIGTERM set a flag that the spin loop checks (rclpy's own handlers are not installed):
-    no KeyboardInterrupt can land inside the executor or a message conversion, so the node always
-    stops in order and saves. Returns (stop list, previous handlers)."""
-    stop = []
-    previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-    return stop, previous
+        status = node.final_save()
+        if status != 'disabled':
+            print(f'{NODE_NAME}: final save: {status}', file=sys.stderr)
+    except Exception as exc:
+        print(f'{NODE_NAME}: final save failed: {exc}', file=sys.stderr)
+    node.close()
 
 
 def main(args=None):
-    rc = 0
-    node = None
-    previous = {}
-    try:
-        try:
-            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        except Exception as exc:      # bad --ros-args and the like: one line, not a traceback
-            if isinstance(exc, KeyboardInterrupt):
-                raise
-            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
-            return 2
-        stop, previous = install_stop_handlers()
-        try:
-            node = IdentifierNode()
-
-            def on_error(exc, node=node):
-                node.n_callback_errors += 1
-                node.get_logger().error(f'message dropped: {type(exc).__name__}: {exc}',
-                                        throttle_duration_sec=10.0)
-            if not stop:
-                spin_until_signalled(node, stop, on_error)
-        except ShipIdentError as exc:
-            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
-            rc = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass            # a clean stop, then the final save below
-    finally:
-        if node is not None:
-            try:
-                status = node.final_save()
-                if status != 'disabled':
-                    print(f'{NODE_NAME}: final save: {status}', file=sys.stderr)
-            except Exception as exc:   # never lose the shutdown to a save problem
-                print(f'{NODE_NAME}: final save failed: {exc}', file=sys.stderr)
-            node.close()
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return rc
+    return runtime.run(NODE_NAME, IdentifierNode, args=args, finish=_finish)
 
 
 if __name__ == '__main__':

@@ -36,17 +36,13 @@ run of consecutive samples, padded with its first state as ``ship-ident evaluate
 from __future__ import annotations
 
 import math
-import signal
 import sys
 import time
 from collections import deque
 
 import numpy as np
 
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
-from rclpy.signals import SignalHandlerOptions
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -59,8 +55,7 @@ from std_msgs.msg import Float64
 from ship_ident.errors import ShipIdentError
 from ship_ident.online import TransitionFormer
 from ship_ident.ros import conversions as cv
-from ship_ident.ros import params
-from ship_ident.ros.identifier_node import _model_dir, install_stop_handlers, spin_until_signalled
+from ship_ident.ros import params, runtime
 
 NODE_NAME = 'predictor'
 
@@ -71,7 +66,7 @@ class PredictorError(ShipIdentError):
 
 PARAMETERS = (
     params.ParamSpec('model_path', '', 'model directory to serve (ship-ident train --out, or the identifier\'s '
-                     'model_path); required', read_only=True, check=_model_dir,
+                     'model_path); required', read_only=True, check=runtime.model_dir_check,
                      constraints='the path of an existing model directory (metadata.json + weights.safetensors)'),
     params.ParamSpec('dt', 0.0, 'sample interval (s) of the prediction stamps and the path; 0 = the model\'s '
                      '(an explicit value must agree with it within 1 %)', range=(0.0, 60.0), read_only=True),
@@ -325,42 +320,7 @@ class PredictorNode(Node):
 
 
 def main(args=None):
-    rc = 0
-    node = None
-    previous = {}
-    try:
-        try:
-            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-        except Exception as exc:      # bad --ros-args and the like: one line, not a traceback
-            if isinstance(exc, KeyboardInterrupt):
-                raise
-            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
-            return 2
-        stop, previous = install_stop_handlers()
-        try:
-            node = PredictorNode()
-
-            def on_error(exc, node=node):
-                node.n_callback_errors += 1
-                node.get_logger().error(f'message dropped: {type(exc).__name__}: {exc}',
-                                        throttle_duration_sec=10.0)
-            if not stop:
-                spin_until_signalled(node, stop, on_error)
-        except ShipIdentError as exc:
-            print(f'{NODE_NAME}: error: {exc}', file=sys.stderr)
-            rc = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return rc
+    return runtime.run(NODE_NAME, PredictorNode, args=args)
 
 
 if __name__ == '__main__':

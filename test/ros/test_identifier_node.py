@@ -208,7 +208,7 @@ import json, sys
 import rclpy
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
-from ship_ident.ros.identifier_node import spin_until_signalled
+from ship_ident.ros.runtime import spin_until_signalled
 rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
 node = Node('survivor')
 calls, stop, errors = [], [], []

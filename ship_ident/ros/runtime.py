@@ -1,0 +1,103 @@
+"""What the identifier and predictor entry points share: stop handling, the spin loop, main().
+
+SIGINT/SIGTERM only set a flag that the spin loop checks (rclpy's own handlers are not installed),
+so no KeyboardInterrupt lands inside the executor or a message conversion and a node always stops
+in order. An exception raised while a message is taken or handled is counted on the node
+(``n_callback_errors``), logged with throttling, and spinning goes on.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
+
+from ship_ident.errors import ShipIdentError
+
+
+def model_dir_check(text):
+    """Parameter check of a model directory path: None when acceptable, else the reason."""
+    if '\x00' in text:
+        return 'a path cannot contain NUL'
+    path = os.path.expanduser(text)
+    if text and os.path.exists(path) and not os.path.isdir(path):
+        return f'{text} exists and is not a directory'
+    return None
+
+
+def install_stop_handlers():
+    """SIGINT/SIGTERM append to the returned list. Returns (stop list, previous handlers)."""
+    stop = []
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
+                for sig in (signal.SIGINT, signal.SIGTERM)}
+    return stop, previous
+
+
+def spin_until_signalled(node, stop, on_error):
+    """Spin ``node`` until ``stop`` (a list the signal handlers append to) is non-empty.
+
+    An exception raised while the executor takes or handles a message (e.g. rclpy's ``RuntimeError:
+    Unable to convert call argument '0' to Python object`` from ``take_message`` when a message cannot
+    be converted) is passed to ``on_error`` and spinning goes on: one bad message must not end a node
+    that runs for weeks."""
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    try:
+        while not stop:
+            try:
+                executor.spin_once(timeout_sec=0.1)
+            except (KeyboardInterrupt, ExternalShutdownException):
+                raise
+            except ShipIdentError:
+                raise
+            except Exception as exc:       # noqa: BLE001 - counted and logged, the node stays up
+                on_error(exc)
+    finally:
+        executor.shutdown(timeout_sec=1.0)
+
+
+def _count_and_log(node, exc):
+    node.n_callback_errors += 1
+    node.get_logger().error(f'message dropped: {type(exc).__name__}: {exc}', throttle_duration_sec=10.0)
+
+
+def run(node_name: str, make_node, args=None, finish=None) -> int:
+    """The body of a node's ``main(args)``: init, build with ``make_node()``, spin until signalled,
+    ``finish(node)`` (e.g. a final save) before the node is destroyed. A ShipIdentError while
+    building or spinning is one error line and status 2; a signal is a clean stop, status 0."""
+    rc = 0
+    node = None
+    previous = {}
+    try:
+        try:
+            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        except Exception as exc:      # bad --ros-args and the like: one line, not a traceback
+            if isinstance(exc, KeyboardInterrupt):
+                raise
+            print(f'{node_name}: error: {exc}', file=sys.stderr)
+            return 2
+        stop, previous = install_stop_handlers()
+        try:
+            node = make_node()
+            if not stop:
+                spin_until_signalled(node, stop, lambda exc: _count_and_log(node, exc))
+        except ShipIdentError as exc:
+            print(f'{node_name}: error: {exc}', file=sys.stderr)
+            rc = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass            # a clean stop, then finish() below
+    finally:
+        if node is not None:
+            if finish is not None:
+                finish(node)
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        rclpy.try_shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return rc
