@@ -1,6 +1,6 @@
 """Latency, CPU and memory of the identifier (training on) and the predictor, at 10 and 100 Hz input.
 
-    .venv/bin/python benchmarks/latency.py [--seconds 30] [--quick]
+    .venv/bin/python benchmarks/latency.py [--seconds 30] [--quick] [--repeat 3] [--no-gil]
 
 For each configuration it starts, each in its own process on a private ROS domain (loopback only):
 the simulator (Mariner 20/20 zigzag at 10 Hz, ``real_time_factor`` 1 or 10 -> 10 or 100 states per
@@ -9,7 +9,8 @@ at once, nothing else: the floor of what any rclpy node can do here) and the obs
 (test/ros/observer_identifier.py). Two latencies are printed:
 
 * inside the node: from a state's arrival (rmw ``received_timestamp``) to its prediction's
-  publication, as the node measures it and publishes on /diagnostics (p50/p99 over its last 5000);
+  publication, as the node measures it and publishes on /diagnostics (p50/p99 over its last 5000,
+  restarted when the published method changes, so the identifier's figure is the agent's alone);
 * across processes: from the simulator's sending of a state to the node's sending of its
   prediction, both from the publishers' DDS source timestamps (``MessageInfo.source_timestamp``),
   beside the same figure for the relay in the same run, and their ratio (only that ratio means
@@ -206,7 +207,10 @@ def run_config(name, node_args, rtf, seconds, tmp, wait_key=None, lead_s=0.0):
         res['ratio_p50'] = res['node_p50_ms'] / res['relay_p50_ms']
         res['ratio_p99'] = res['node_p99_ms'] / res['relay_p99_ms']
     res['published_method'] = last.get('published_method', last.get('method'))
-    res['updates_per_s'] = last.get('updates_per_s')
+    try:
+        res['updates_per_s'] = float(last.get('updates_per_s') or 0.0)
+    except ValueError:
+        res['updates_per_s'] = float('nan')
     res['resources'] = mon.summary(t_from)
     return res
 
@@ -273,20 +277,46 @@ def gil_probe(mode, seconds, switch_interval=None):
             'max_ms': float(a.max()), 'updates_per_s': float(ups or 0.0), 'n': int(a.size)}
 
 
+def _median_of(rs):
+    """One row of medians over the runs of a configuration (ratios are medians of per-run ratios)."""
+    ok = [r for r in rs if 'error' not in r]
+    if not ok:
+        return rs[-1]
+    out = dict(ok[-1])
+    for key, val in ok[-1].items():
+        if isinstance(val, (int, float)) and not isinstance(val, bool):
+            out[key] = float(np.median([r[key] for r in ok if key in r]))
+    out['runs'] = len(ok)
+    if len(ok) < len(rs):
+        out['failed_runs'] = len(rs) - len(ok)
+    res = {}
+    for r in ok:
+        for name, v in r.get('resources', {}).items():
+            res.setdefault(name, []).append(v)
+    out['resources'] = {name: {'cpu_pct': float(np.median([v['cpu_pct'] for v in vs])),
+                               'rss_mb': float(max(v['rss_mb'] for v in vs))} for name, vs in res.items()}
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--relay', action='store_true', help=argparse.SUPPRESS)
     ap.add_argument('--seconds', type=float, default=30.0, help='measured wall seconds per configuration')
     ap.add_argument('--quick', action='store_true', help='only the identifier (process) at 100 Hz')
     ap.add_argument('--gil-only', action='store_true', help='only the in-process GIL probe')
+    ap.add_argument('--no-gil', action='store_true', help='skip the in-process GIL probe')
+    ap.add_argument('--repeat', type=int, default=1, help='runs of each configuration (interleaved); the '
+                    'table shows the median of each figure over the runs')
     args = ap.parse_args()
     if args.relay:
         relay_main()
         return 0
     print('GIL probe (no DDS): a 100 Hz loop running the identifier core, lateness from each tick to the end '
           'of its on_state, while PER-DDPG trains in a worker', flush=True)
-    for label, mode, si in (('no worker (agent none)', None, None), ('worker process', 'process', None),
-                            ('worker thread', 'thread', None), ('worker thread, switch interval 0.5 ms', 'thread', 5e-4)):
+    probes = () if args.no_gil else (
+        ('no worker (agent none)', None, None), ('worker process', 'process', None),
+        ('worker thread', 'thread', None), ('worker thread, switch interval 0.5 ms', 'thread', 5e-4))
+    for label, mode, si in probes:
         if mode is None:
             r = _baseline_probe(args.seconds)
         else:
@@ -316,14 +346,17 @@ def main():
             ('predictor 10 Hz', ['ship_ident.ros.predictor_node', '--ros-args', '-p', f'model_path:={model}'],
              1.0, None, 0.0),
         ]
-    results = []
-    for name, node_args, rtf, cond, lead in configs:
-        print(f'... {name}', flush=True)
-        r = run_config(name.replace(' ', '_'), node_args, rtf, args.seconds, tmp, cond, lead)
-        r['name'] = name
-        results.append(r)
-        print(json.dumps(r), flush=True)
-    print(f'\nlatency, state -> prediction (ms); {args.seconds:g} s measured per row; machine load '
+    runs = {name: [] for name, *_ in configs}
+    for k in range(max(1, args.repeat)):
+        for name, node_args, rtf, cond, lead in configs:
+            print(f'... {name} (run {k + 1}/{args.repeat})', flush=True)
+            r = run_config(f'{name.replace(" ", "_")}_{k}', node_args, rtf, args.seconds, tmp, cond, lead)
+            r['name'] = name
+            runs[name].append(r)
+            print(json.dumps(r), flush=True)
+    results = [_median_of(rs) for rs in runs.values()]
+    print(f'\nlatency, state -> prediction (ms); {args.seconds:g} s measured per row, median of '
+          f'{max(1, args.repeat)} run(s) per figure (each ratio is taken within its run); machine load '
           f'{os.getloadavg()[0]:.1f} (2 cores)')
     print(f'{"configuration":<28} {"inside p50":>10} {"p99":>7} | {"DDS node p50":>12} {"p99":>7} | '
           f'{"relay p50":>9} {"p99":>7} | {"ratio p50":>9} {"p99":>6} | {"preds/states":>12}')
@@ -334,7 +367,7 @@ def main():
         f = lambda k: f'{r.get(k, float("nan")):.2f}'
         print(f'{r["name"]:<28} {f("inside_p50_ms"):>10} {f("inside_p99_ms"):>7} | {f("node_p50_ms"):>12} '
               f'{f("node_p99_ms"):>7} | {f("relay_p50_ms"):>9} {f("relay_p99_ms"):>7} | {f("ratio_p50"):>9} '
-              f'{f("ratio_p99"):>6} | {r["predictions"]:>5}/{r["states"]:<6}')
+              f'{f("ratio_p99"):>6} | {int(r["predictions"]):>5}/{int(r["states"]):<6}')
     print(f'\nCPU (% of one core) and peak RSS (MB) during the measurement')
     for r in results:
         if 'resources' in r:

@@ -540,9 +540,36 @@ def _die_with_parent(parent_pid: int) -> None:
         pass
 
 
+TRAINER_PRIORITIES = ('idle', 'background', 'normal')
+
+
+def _lower_priority(priority: str) -> str:
+    """Lower the calling process's CPU priority; returns what was applied.
+
+    ``idle`` = Linux ``SCHED_IDLE``: the worker runs only on CPU time nobody else wants, and the
+    scheduler treats a core that runs nothing else as idle, so the node's (and its peers') wake-ups
+    land there at once instead of queueing behind it (benchmarks/latency.py: on 2 cores this halved
+    the state -> prediction latency against ``nice 10``). ``background`` = nice 10 (the fallback where
+    SCHED_IDLE is missing); ``normal`` = unchanged. Lowering one's own priority needs no privilege."""
+    if priority == 'normal':
+        return 'normal'
+    if priority == 'idle' and hasattr(os, 'SCHED_IDLE'):
+        try:
+            os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+            return 'idle'
+        except OSError:
+            pass
+    try:
+        os.nice(10)
+        return 'background'
+    except OSError:
+        return 'normal'
+
+
 def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: dict, initial,
                   updates_per_sample: float, sync_period_s: float, burst: int, warmup: int,
-                  torch_threads: int, in_process: bool, parent_pid: int, idle_pause_s: float):
+                  torch_threads: int, in_process: bool, parent_pid: int, idle_pause_s: float,
+                  priority: str = 'idle'):
     """Body of the training worker (a process or a thread). Never raises: errors go to ``out_q``.
 
     The method fits its own normalisation on its first transitions (``per-ddpg``: its ``warmup``
@@ -561,10 +588,7 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
             out_q.cancel_join_thread()
             cmd_q.cancel_join_thread()
             _die_with_parent(parent_pid)
-            try:
-                os.nice(10)      # background work: the node's callbacks win any contention for a core
-            except OSError:
-                pass
+            _lower_priority(priority)
         try:
             import torch
             torch.set_num_threads(max(1, int(torch_threads)))
@@ -721,9 +745,11 @@ class Trainer:
     def __init__(self, method_name: str, seed: int = 0, hyperparameters: Optional[dict] = None,
                  initial=None, updates_per_sample: float = 0.0, sync_period_s: float = 1.0, burst: int = 4,
                  warmup: int = 300, mode: str = 'process', queue_size: int = 64, batch_rows: int = 256,
-                 torch_threads: int = 1, idle_pause_s: float = 5.0):
+                 torch_threads: int = 1, idle_pause_s: float = 5.0, priority: str = 'idle'):
         if mode not in ('process', 'thread'):
             raise OnlineError(f'trainer mode must be process or thread, got {mode!r}')
+        if priority not in TRAINER_PRIORITIES:
+            raise OnlineError(f'trainer priority must be one of {", ".join(TRAINER_PRIORITIES)}, got {priority!r}')
         if updates_per_sample < 0:
             raise OnlineError(f'updates_per_sample must be >= 0, got {updates_per_sample}')
         self.method_name = method_name
@@ -736,7 +762,7 @@ class Trainer:
         self.last_stats: dict = {}
         args = (method_name, int(seed), dict(hyperparameters or {}), initial, float(updates_per_sample),
                 float(sync_period_s), int(burst), int(warmup), int(torch_threads), mode == 'process', os.getpid(),
-                float(idle_pause_s))
+                float(idle_pause_s), priority)
         if mode == 'process':
             import multiprocessing as mp
             ctx = mp.get_context('spawn')
@@ -895,6 +921,7 @@ class OnlineConfig:
     lr_final_fraction: float = 0.1      # floor of the agent's cosine lr schedule (online: keep adapting)
     seed: int = 0
     trainer_mode: str = 'process'       # process | thread
+    trainer_priority: str = 'idle'      # idle (SCHED_IDLE) | background (nice 10) | normal; process mode only
     sync_period_s: float = 1.0
     update_burst: int = 4
     best_margin: float = 0.1
@@ -964,7 +991,8 @@ class OnlineIdentifier:
                 self.trainer = Trainer(c.agent, seed=c.seed, hyperparameters=hp,
                                        initial=agent_initial, updates_per_sample=c.updates_per_sample,
                                        sync_period_s=c.sync_period_s, burst=c.update_burst,
-                                       warmup=c.warmup_samples, mode=c.trainer_mode)
+                                       warmup=c.warmup_samples, mode=c.trainer_mode,
+                                       priority=c.trainer_priority)
         self.selector = BestSelector([n for n in (self.agent_label, 'rls') if n], margin=c.best_margin,
                                      patience=c.best_patience)
         self.resumed = agent_initial is not None or rls_initial is not None

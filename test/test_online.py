@@ -1,4 +1,5 @@
 """Unit tests of the online core (ship_ident.online), without ROS."""
+import os
 import time
 
 import numpy as np
@@ -303,6 +304,25 @@ def test_trainer_hands_off_and_syncs(mode):
     finally:
         tr.stop()
     assert not tr.alive
+
+
+@pytest.mark.skipif(not hasattr(os, 'SCHED_IDLE'), reason='Linux scheduling policy')
+@pytest.mark.parametrize('priority', ['idle', 'background', 'normal'])
+def test_trainer_process_priority(priority):
+    """The training process lowers its own CPU priority (the node's callbacks win every core)."""
+    tr = Trainer('rls', warmup=20, mode='process', priority=priority)
+    try:
+        assert tr.request_state(timeout=30.0) is not None      # the worker is up and answering
+        policy = os.sched_getscheduler(tr.pid)
+        nice = os.getpriority(os.PRIO_PROCESS, tr.pid) - os.getpriority(os.PRIO_PROCESS, 0)
+        if priority == 'idle':
+            assert policy == os.SCHED_IDLE
+        else:
+            assert policy == os.SCHED_OTHER and nice == (10 if priority == 'background' else 0)
+    finally:
+        tr.stop()
+    with pytest.raises(OnlineError, match='priority'):
+        Trainer('rls', mode='thread', priority='realtime')
 
 
 def test_trainer_bounded_handoff_counts_drops():

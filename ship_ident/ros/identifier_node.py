@@ -127,13 +127,16 @@ PARAMETERS = (
     params.ParamSpec('seed', 0, 'seed of the agent', range=(0, 2**31 - 1), read_only=True),
     params.ParamSpec('trainer', 'process', 'where the agent trains: a spawned process (never holds this '
                      'node\'s GIL) or a thread', choices=('process', 'thread'), read_only=True),
+    params.ParamSpec('trainer_priority', 'idle', 'CPU priority of the training process: idle = Linux '
+                     'SCHED_IDLE (trains only on CPU time nothing else wants: the lowest latency), background = '
+                     'nice 10, normal = the node\'s own', choices=('idle', 'background', 'normal'), read_only=True),
     params.ParamSpec('sync_period_s', 1.0, 'wall seconds between weight syncs from the training worker',
                      range=(0.05, 600.0), read_only=True),
     params.ParamSpec('qos_depth', 100, 'keep-last depth of the (best-effort) input subscriptions',
                      range=(1, 100_000), read_only=True),
 )
 
-_LATENCY_KEEP = 5000      # latencies kept for the percentiles (bounded)
+_LATENCY_KEEP = 5000      # latencies kept for the percentiles (bounded; restarted when the published method changes)
 
 
 def _stamp(t: float) -> Time:
@@ -206,7 +209,8 @@ class IdentifierNode(Node):
                            rls_hyperparameters={'forgetting': p['rls_forgetting']},
                            diagnostics_window=p['diagnostics_window'], rudder_timeout=p['rudder_timeout'],
                            max_forward_jump=p['max_forward_jump_s'], lr_final_fraction=p['lr_final_fraction'],
-                           seed=p['seed'], trainer_mode=p['trainer'], sync_period_s=p['sync_period_s'])
+                           seed=p['seed'], trainer_mode=p['trainer'], trainer_priority=p['trainer_priority'],
+                           sync_period_s=p['sync_period_s'])
         try:
             self.core = OnlineIdentifier(cfg, agent_initial=agent_initial, rls_initial=rls_initial)
         except ShipIdentError as exc:
@@ -220,12 +224,16 @@ class IdentifierNode(Node):
         self.pub_pred = self.create_publisher(TwistStamped, 'ship/prediction', qos_out)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(TwistStamped, 'ship/state', self._on_state, qos_in)
-        self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in)
-        self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in)
+        polled = runtime.PolledGroup()      # taken by _take_inputs, never woken for by the executor
+        self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in,
+                                                   callback_group=polled)
+        self.sub_odom = self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in,
+                                                 callback_group=polled)
         self.create_service(Trigger, '~/save', self._srv_save)
         self.create_service(Trigger, '~/reset', self._srv_reset)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
+        self.create_timer(0.1, self._take_inputs, clock=self._steady)
         if self.model_path:
             self.create_timer(p['save_period_s'], self._periodic_save, clock=self._steady)
 
@@ -234,6 +242,7 @@ class IdentifierNode(Node):
         self._cb_max = 0.0          # s, longest state callback up to the publication (since the last diagnostics)
         self._apply_max = 0.0       # s, longest weight rebuild
         self._latency = deque(maxlen=_LATENCY_KEEP)    # ns, arrival -> publication
+        self._latency_method = None     # what published the latencies kept (restarted when it changes)
         self._next_poll = 0.0
         self._poll_period = min(0.2, p['sync_period_s'] / 2)
         self._save_lock = threading.Lock()
@@ -252,26 +261,24 @@ class IdentifierNode(Node):
     def _on_rudder(self, msg: Float64, info):
         self.core.on_rudder(cv.rudder_from_ros(msg.data), info.get('source_timestamp') or None)
 
-    def _drain_rudder(self, limit=1000):
-        """Take the rudder messages already queued, so that the state about to be judged can be paired
-        with the rudder held when it was published even when this node fell behind (bounded)."""
-        sub = self.sub_rudder
-        for _ in range(limit):
+    def _take_inputs(self, rudder_only=False):
+        """Take the rudder and odometry messages waiting (their subscriptions are polled, never
+        dispatched by the executor): the rudder at each state, so that the state is paired with the
+        rudder held when it was published, and both from a 10 Hz timer, so that they are counted (and
+        the rudder held) while no states come."""
+        subs = ((self.sub_rudder, self._on_rudder), (self.sub_odom, self._on_odom))
+        for sub, cb in subs[:1] if rudder_only else subs:
             try:
-                with sub.handle:
-                    got = sub.handle.take_message(sub.msg_type, sub.raw)
-            except Exception:        # an rclpy without this API: the executor delivers them instead
-                return
-            if got is None:
-                return
-            self._on_rudder(*got)
+                runtime.take_queued(sub, cb)
+            except Exception as exc:      # a message rclpy cannot convert: counted, the rest still taken
+                runtime.count_and_log(self, exc)
 
-    def _on_odom(self, msg: Odometry):
+    def _on_odom(self, msg: Odometry, info=None):
         self.n_odom += 1
 
     def _on_state(self, msg: TwistStamped, info):
         t0 = time.perf_counter()
-        self._drain_rudder()
+        self._take_inputs(rudder_only=True)
         if msg.header.stamp.nanosec >= 1_000_000_000:     # not a valid builtin_interfaces/Time
             self.core.reject_state('bad_stamp')
             return
@@ -287,6 +294,9 @@ class IdentifierNode(Node):
             self.pub_pred.publish(out)
             recv = info.get('received_timestamp') if info else None
             if recv:
+                if pred.method != self._latency_method:     # e.g. rls -> per-ddpg after the warm-up
+                    self._latency.clear()
+                    self._latency_method = pred.method
                 self._latency.append(time.time_ns() - recv)
         # housekeeping right after the publication, when the next state is furthest away
         t1 = time.perf_counter()

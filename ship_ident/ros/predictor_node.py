@@ -150,8 +150,11 @@ class PredictorNode(Node):
         self.pub_path = self.create_publisher(Path, 'ship/predicted_path', 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(TwistStamped, 'ship/state', self._on_state, qos_in)
-        self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in)
-        self.sub_odom = self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in)
+        polled = runtime.PolledGroup()      # taken by _take_inputs, never woken for by the executor
+        self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in,
+                                                   callback_group=polled)
+        self.sub_odom = self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in,
+                                                 callback_group=polled)
         self._odom = deque(maxlen=64)          # (stamp s, x N, y E, psi, frame_id)
         self._latency = deque(maxlen=_LATENCY_KEEP)
         self.n_published = 0
@@ -161,6 +164,7 @@ class PredictorNode(Node):
         self.n_callback_errors = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
+        self.create_timer(0.1, self._take_inputs, clock=self._steady)
         self.get_logger().info(f'serving {self.meta.get("method")} from {self.model_path} (dt {self.dt:g} s'
                                + (f', horizon {p["horizon"]}' if p['horizon'] else '') + ')')
 
@@ -190,16 +194,16 @@ class PredictorNode(Node):
             return
         self._odom.append((cv.stamp_to_sec(st), x, y, psi, msg.header.frame_id or 'odom'))
 
-    def _drain(self, sub, handler, limit=1000):
-        for _ in range(limit):
+    def _take_inputs(self, rudder_only=False):
+        """Take the rudder and odometry messages waiting (their subscriptions are polled, never
+        dispatched by the executor): the rudder at each state, the odometry when a path is due, both
+        from a 10 Hz timer."""
+        subs = ((self.sub_rudder, self._on_rudder), (self.sub_odom, self._on_odom))
+        for sub, cb in subs[:1] if rudder_only else subs:
             try:
-                with sub.handle:
-                    got = sub.handle.take_message(sub.msg_type, sub.raw)
-            except Exception:
-                return
-            if got is None:
-                return
-            handler(*got)
+                runtime.take_queued(sub, cb)
+            except Exception as exc:      # a message rclpy cannot convert: counted, the rest still taken
+                runtime.count_and_log(self, exc)
 
     def _model_input(self, t: float, s: np.ndarray) -> np.ndarray:
         if self.context_length == 1:
@@ -213,7 +217,7 @@ class PredictorNode(Node):
         return np.asarray(w)
 
     def _on_state(self, msg: TwistStamped, info):
-        self._drain(self.sub_rudder, self._on_rudder)
+        self._take_inputs(rudder_only=True)
         if msg.header.stamp.nanosec >= 1_000_000_000:     # not a valid builtin_interfaces/Time
             self.former.reject('bad_stamp')
             return
@@ -246,7 +250,7 @@ class PredictorNode(Node):
             self._publish_path(t, ev.s, h)
 
     def _publish_path(self, t: float, s: np.ndarray, horizon: int):
-        self._drain(self.sub_odom, self._on_odom)
+        self._take_inputs()
         pose = None
         for o in reversed(self._odom):
             if o[0] <= t + 1e-6:

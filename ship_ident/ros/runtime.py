@@ -12,10 +12,44 @@ import signal
 import sys
 
 import rclpy
+from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
 from ship_ident.errors import ShipIdentError
+
+
+class PolledGroup(CallbackGroup):
+    """A callback group the executor never runs: the node takes its subscriptions' messages itself
+    (:func:`take_queued`), e.g. the rudder at the moment a state arrives.
+
+    Used for the inputs that only matter when a state comes: the executor then wakes once per state
+    instead of once per message (the rudder is published just before each state, and every wake-up of
+    rclpy's executor costs a few hundred microseconds on the path of the state behind it)."""
+
+    def can_execute(self, entity) -> bool:
+        return False
+
+    def beginning_execution(self, entity) -> bool:
+        return False
+
+    def ending_execution(self, entity) -> None:
+        pass
+
+
+def take_queued(sub, callback, limit=1000) -> int:
+    """Take up to ``limit`` messages waiting on ``sub`` and pass each to ``callback(msg, info)``;
+    returns how many. An error while taking one (a message rclpy cannot convert) is raised to the
+    caller after the messages before it were handled."""
+    n = 0
+    for _ in range(limit):
+        with sub.handle:
+            got = sub.handle.take_message(sub.msg_type, sub.raw)
+        if got is None:
+            break
+        n += 1
+        callback(*got)
+    return n
 
 
 def model_dir_check(text):
@@ -59,7 +93,8 @@ def spin_until_signalled(node, stop, on_error):
         executor.shutdown(timeout_sec=1.0)
 
 
-def _count_and_log(node, exc):
+def count_and_log(node, exc):
+    """Count (``node.n_callback_errors``) and log, throttled, a message that could not be handled."""
     node.n_callback_errors += 1
     node.get_logger().error(f'message dropped: {type(exc).__name__}: {exc}', throttle_duration_sec=10.0)
 
@@ -83,7 +118,7 @@ def run(node_name: str, make_node, args=None, finish=None) -> int:
         try:
             node = make_node()
             if not stop:
-                spin_until_signalled(node, stop, lambda exc: _count_and_log(node, exc))
+                spin_until_signalled(node, stop, lambda exc: count_and_log(node, exc))
         except ShipIdentError as exc:
             print(f'{node_name}: error: {exc}', file=sys.stderr)
             rc = 2
