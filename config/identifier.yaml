@@ -19,5 +19,7 @@ identifier:
     lr_final_fraction: 0.1   # floor of the agent's cosine lr schedule (final/initial): keeps a long-running node adapting
     seed: 0                  # agent seed
     trainer: process         # process | thread: where the agent trains
+    trainer_priority: idle   # idle (SCHED_IDLE: trains on spare CPU only) | background (nice 10) | normal
     sync_period_s: 1.0       # wall seconds between weight syncs from the training worker
     qos_depth: 100           # keep-last depth of the best-effort input subscriptions
+    diagnostics_period_s: 1.0 # wall seconds between /diagnostics messages

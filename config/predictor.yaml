@@ -10,3 +10,4 @@ predictor:
     rudder_timeout: 0.0      # a rudder older than this (s) is counted stale; 0 = 2.5 dt
     max_forward_jump_s: 60.0 # a state this far (s) ahead of the last is a candidate segment: alone rejected (future_stamp)
     qos_depth: 100           # keep-last depth of the best-effort input subscriptions
+    diagnostics_period_s: 1.0 # wall seconds between /diagnostics messages

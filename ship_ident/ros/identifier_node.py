@@ -17,10 +17,11 @@ topic                  type                            content
 ``ship/odom`` (in)     nav_msgs/Odometry               optional; only counted (the predictor uses it)
 ``ship/prediction``    geometry_msgs/TwistStamped      predicted next [u, v, r] in FLU, stamped with the
                                                        state's stamp + dt, frame_id of the state
-``/diagnostics``       diagnostic_msgs/DiagnosticArray 1 Hz (steady clock): window RMSE per DOF of the
-                                                       agent, rls and persistence, skill, R², updates/s,
-                                                       buffer fill, mean reward, rejections by reason,
-                                                       latency p50/p99 (arrival -> publication), saves
+``/diagnostics``       diagnostic_msgs/DiagnosticArray every ``diagnostics_period_s`` (1 s, steady clock):
+                                                       window RMSE per DOF of the agent, rls and
+                                                       persistence, skill, R², updates/s, buffer fill,
+                                                       mean reward, rejections by reason, latency
+                                                       p50/p99 (arrival -> publication), saves
 =====================  ==============================  ==============================================
 
 Topic names are relative (``/ship/...`` in the root namespace) and remappable as usual
@@ -134,6 +135,8 @@ PARAMETERS = (
                      range=(0.05, 600.0), read_only=True),
     params.ParamSpec('qos_depth', 100, 'keep-last depth of the (best-effort) input subscriptions',
                      range=(1, 100_000), read_only=True),
+    params.ParamSpec('diagnostics_period_s', 1.0, 'wall seconds between /diagnostics messages (the ROS '
+                     'convention is 1 Hz)', range=(0.05, 60.0), read_only=True),
 )
 
 _LATENCY_KEEP = 5000      # latencies kept for the percentiles (bounded; restarted when the published method changes)
@@ -232,7 +235,7 @@ class IdentifierNode(Node):
         self.create_service(Trigger, '~/save', self._srv_save)
         self.create_service(Trigger, '~/reset', self._srv_reset)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
+        self.create_timer(p['diagnostics_period_s'], self._publish_diagnostics, clock=self._steady)
         self.create_timer(0.1, self._take_inputs, clock=self._steady)
         if self.model_path:
             self.create_timer(p['save_period_s'], self._periodic_save, clock=self._steady)

@@ -79,6 +79,8 @@ PARAMETERS = (
                      'continues from it it opens a new segment', range=(0.001, 1e9), read_only=True),
     params.ParamSpec('qos_depth', 100, 'keep-last depth of the (best-effort) input subscriptions',
                      range=(1, 100_000), read_only=True),
+    params.ParamSpec('diagnostics_period_s', 1.0, 'wall seconds between /diagnostics messages (the ROS '
+                     'convention is 1 Hz)', range=(0.05, 60.0), read_only=True),
 )
 
 _LATENCY_KEEP = 5000
@@ -163,7 +165,7 @@ class PredictorNode(Node):
                        'odom_bad_stamp': 0}
         self.n_callback_errors = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
-        self.create_timer(1.0, self._publish_diagnostics, clock=self._steady)
+        self.create_timer(p['diagnostics_period_s'], self._publish_diagnostics, clock=self._steady)
         self.create_timer(0.1, self._take_inputs, clock=self._steady)
         self.get_logger().info(f'serving {self.meta.get("method")} from {self.model_path} (dt {self.dt:g} s'
                                + (f', horizon {p["horizon"]}' if p['horizon'] else '') + ')')

@@ -538,8 +538,10 @@ class Runner:
         persistence's, and the lag from the state's publication to the prediction's. A prediction
         belongs to the phase that sent its state: the phase being sent when it arrived, or the one
         before (stamps may repeat across phases after a jump back, never within one)."""
-        by_phase = defaultdict(lambda: {'n': 0, 'nonfinite': 0, 'err': [], 'pers': [], 'lag_ms': [], 'ref': []})
+        by_phase = defaultdict(lambda: {'n': 0, 'nonfinite': 0, 'err': [], 'pers': [], 'lag_ms': [], 'ref': [],
+                                        'behind': []})
         dtk = _key(self.dt_ns)
+        sent_times = {ph: np.sort(np.fromiter(d.values(), dtype=np.int64)) for ph, d in self.pub_ns.items()}
         for key, x, y, wz, src, _, arrived in preds:
             state_key = key - dtk
             ph = next((c for c in (arrived, arrived - 1) if state_key in self.truth.get(c, ())), None)
@@ -551,6 +553,10 @@ class Runner:
             if ph is None:
                 continue
             b['lag_ms'].append((src - self.pub_ns[ph][state_key]) * 1e-6)
+            # the same lag counted in messages: states of the phase sent after this one and before
+            # its prediction was (a backlog shows as a growing count, whatever the machine's speed)
+            ts = sent_times[ph]
+            b['behind'].append(int(np.searchsorted(ts, src, side='right') - np.searchsorted(ts, self.pub_ns[ph][state_key], side='right')))
             ref = self.expected.get(ph, {}).get(key)
             if ref is not None:
                 b['ref'].append(float(np.max(np.abs(np.array([x, y, wz]) - ref))))
@@ -588,6 +594,12 @@ class Runner:
                                'max': float(a.max()), 'n': int(a.size),
                                'p50_first_third': float(np.percentile(a[:max(1, a.size // 3)], 50)),
                                'p50_last_third': float(np.percentile(a[-max(1, a.size // 3):], 50))}
+            if b['behind']:
+                a = np.asarray(b['behind'])
+                third = max(1, a.size // 3)
+                r['behind'] = {'p50': float(np.percentile(a, 50)), 'max': int(a.max()), 'n': int(a.size),
+                               'p50_first_third': float(np.percentile(a[:third], 50)),
+                               'p50_last_third': float(np.percentile(a[-third:], 50))}
             out[ph] = r
         return out
 

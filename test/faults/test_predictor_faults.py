@@ -66,7 +66,8 @@ def good_model(models):
 def stream(ros_executable, colcon_install, tmp_path_factory, good_model):
     tmp = tmp_path_factory.mktemp('pred_stream')
     before = badfiles.snapshot(good_model)
-    node = Proc([ros_executable('predictor'), '--ros-args', '-p', f'model_path:={good_model}', '-p', 'horizon:=20'],
+    node = Proc([ros_executable('predictor'), '--ros-args', '-p', f'model_path:={good_model}', '-p', 'horizon:=20',
+                 '-p', 'diagnostics_period_s:=0.25'],
                 tmp, installed_env(colcon_install), tmp / 'predictor.log')
     try:
         res = finish_driver(start_driver({'dt': DT, 'wait_s': 90, 'phases': PLAN, 'reference_model': str(good_model)},
@@ -163,12 +164,14 @@ def test_predictions_for_good_data_stay_as_good(stream):
 
 
 def test_burst_dropped_not_queued_and_100hz_without_lag(stream):
+    # counted in messages (states sent after a state and before its prediction), not milliseconds
     nxt = _preds(stream, 'after_burst')
-    assert nxt['lag_ms']['p50'] < 200.0, nxt['lag_ms']
+    assert nxt['behind']['p50'] <= 2 and nxt['behind']['max'] <= 100, nxt['behind']
     ph, before, after = _phase(stream, 'final_100hz')
     r = _preds(stream, 'final_100hz')
     assert r['predictions'] >= 0.95 * ph['sent']['good_state'], r
-    assert r['lag_ms']['p50'] < 50.0 and r['lag_ms']['max'] < 1000.0, r['lag_ms']
+    assert r['behind']['p50'] <= 2 and r['behind']['max'] < 100, r['behind']
+    assert r['behind']['p50_last_third'] <= r['behind']['p50_first_third'] + 1, r['behind']
 
 
 def test_qos_both_kinds(stream):

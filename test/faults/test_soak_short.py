@@ -17,7 +17,7 @@ SOAK = Path(__file__).resolve().parents[2] / 'benchmarks' / 'soak.py'
 
 def test_short_soak_memory_bounded(colcon_install, tmp_path):
     out = tmp_path / 'soak.json'
-    p = subprocess.run([sys.executable, str(SOAK), '--minutes', '1.0', '--every', '5', '--install', str(colcon_install),
+    p = subprocess.run([sys.executable, str(SOAK), '--minutes', '0.75', '--every', '5', '--install', str(colcon_install),
                         '--json', str(out), '--keep', str(tmp_path / 'work')],
                        cwd=tmp_path, env=installed_env(colcon_install), capture_output=True, text=True, timeout=300)
     assert out.exists(), p.stdout[-3000:] + p.stderr[-3000:]

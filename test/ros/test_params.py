@@ -126,3 +126,18 @@ def test_nodes_spinning_under_rclpy_see_what_they_always_saw(tmp_path, sig, seen
                        capture_output=True, text=True, timeout=60, env=ros_env(PYTHONPATH=str(REPO)))
     assert p.returncode == 0, p.stdout + p.stderr
     assert f'{seen}\ndone' in p.stdout, p.stdout + p.stderr
+
+
+@pytest.mark.parametrize('node', ['identifier', 'predictor'])
+def test_config_file_repeats_the_declared_defaults(node):
+    """config/<node>.yaml lists every declared parameter with its declared default (the working
+    defaults; model_path of the predictor is required and has none)."""
+    import importlib
+    import yaml
+    specs = importlib.import_module(f'ship_ident.ros.{node}_node').PARAMETERS
+    repo = Path(__file__).resolve().parents[2]
+    values = yaml.safe_load((repo / 'config' / f'{node}.yaml').read_text())[node]['ros__parameters']
+    assert set(values) == {s.name for s in specs}, set(values) ^ {s.name for s in specs}
+    for s in specs:
+        assert values[s.name] == s.default, (s.name, values[s.name], s.default)
+        assert P.validate_value(s, values[s.name]) is None or s.name == 'model_path', s.name
