@@ -569,7 +569,7 @@ def _lower_priority(priority: str) -> str:
 def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: dict, initial,
                   updates_per_sample: float, sync_period_s: float, burst: int, warmup: int,
                   torch_threads: int, in_process: bool, parent_pid: int, idle_pause_s: float,
-                  priority: str = 'idle'):
+                  priority: str = 'idle', duty: float = 1.0):
     """Body of the training worker (a process or a thread). Never raises: errors go to ``out_q``.
 
     The method fits its own normalisation on its first transitions (``per-ddpg``: its ``warmup``
@@ -577,6 +577,8 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
     once ``warmup`` transitions were observed (at once when resuming from ``initial``).
     With ``updates_per_sample`` = 0 it updates continuously while transitions keep coming (it pauses
     when none arrived for ``idle_pause_s``), otherwise it spends that many updates per transition.
+    ``duty`` < 1 rests after each burst of updates so that training takes at most that fraction of
+    the wall time (of one core).
     """
     try:
         if in_process:
@@ -655,8 +657,10 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
                 out_q.put(msg, timeout=10.0)
             dirty = False
 
+        rest_until = 0.0       # duty cycle: no update before this (monotonic s)
+
         def can_update(now):
-            if not warm:
+            if not warm or now < rest_until:
                 return False
             if updates_per_sample == 0:
                 return now - last_data <= idle_pause_s
@@ -670,7 +674,8 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
                     break
             block = not can_update(now)
             try:
-                item = cmd_q.get(timeout=0.05) if block else cmd_q.get_nowait()
+                wait = min(0.05, max(0.001, rest_until - now)) if now < rest_until else 0.05
+                item = cmd_q.get(timeout=wait) if block else cmd_q.get_nowait()
             except queue.Empty:
                 item = None
             while item is not None:
@@ -710,7 +715,10 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
                 k = burst if updates_per_sample == 0 else int(min(burst, credit))
                 t0 = time.perf_counter()
                 st = method.update(k)
-                t_train += time.perf_counter() - t0
+                spent = time.perf_counter() - t0
+                t_train += spent
+                if duty < 1.0:
+                    rest_until = time.monotonic() + spent * (1.0 - duty) / duty
                 if isinstance(st, dict):
                     stats = {key: val for key, val in st.items()
                              if isinstance(val, (int, float, str, bool)) or val is None}
@@ -745,11 +753,14 @@ class Trainer:
     def __init__(self, method_name: str, seed: int = 0, hyperparameters: Optional[dict] = None,
                  initial=None, updates_per_sample: float = 0.0, sync_period_s: float = 1.0, burst: int = 4,
                  warmup: int = 300, mode: str = 'process', queue_size: int = 64, batch_rows: int = 256,
-                 torch_threads: int = 1, idle_pause_s: float = 5.0, priority: str = 'idle'):
+                 torch_threads: int = 1, idle_pause_s: float = 5.0, priority: str = 'idle',
+                 duty: float = 1.0):
         if mode not in ('process', 'thread'):
             raise OnlineError(f'trainer mode must be process or thread, got {mode!r}')
         if priority not in TRAINER_PRIORITIES:
             raise OnlineError(f'trainer priority must be one of {", ".join(TRAINER_PRIORITIES)}, got {priority!r}')
+        if not 0.0 < duty <= 1.0:
+            raise OnlineError(f'trainer duty must be in (0, 1], got {duty}')
         if updates_per_sample < 0:
             raise OnlineError(f'updates_per_sample must be >= 0, got {updates_per_sample}')
         self.method_name = method_name
@@ -762,7 +773,7 @@ class Trainer:
         self.last_stats: dict = {}
         args = (method_name, int(seed), dict(hyperparameters or {}), initial, float(updates_per_sample),
                 float(sync_period_s), int(burst), int(warmup), int(torch_threads), mode == 'process', os.getpid(),
-                float(idle_pause_s), priority)
+                float(idle_pause_s), priority, float(duty))
         if mode == 'process':
             import multiprocessing as mp
             ctx = mp.get_context('spawn')
@@ -922,6 +933,7 @@ class OnlineConfig:
     seed: int = 0
     trainer_mode: str = 'process'       # process | thread
     trainer_priority: str = 'idle'      # idle (SCHED_IDLE) | background (nice 10) | normal; process mode only
+    trainer_duty: float = 1.0           # at most this fraction of wall time (one core) spent training
     sync_period_s: float = 1.0
     update_burst: int = 4
     best_margin: float = 0.1
@@ -992,7 +1004,7 @@ class OnlineIdentifier:
                                        initial=agent_initial, updates_per_sample=c.updates_per_sample,
                                        sync_period_s=c.sync_period_s, burst=c.update_burst,
                                        warmup=c.warmup_samples, mode=c.trainer_mode,
-                                       priority=c.trainer_priority)
+                                       priority=c.trainer_priority, duty=c.trainer_duty)
         self.selector = BestSelector([n for n in (self.agent_label, 'rls') if n], margin=c.best_margin,
                                      patience=c.best_patience)
         self.resumed = agent_initial is not None or rls_initial is not None

@@ -325,6 +325,29 @@ def test_trainer_process_priority(priority):
         Trainer('rls', mode='thread', priority='realtime')
 
 
+def test_trainer_duty_cycle_still_trains():
+    """A worker limited to a fraction of the wall time rests between bursts but keeps updating."""
+    tr = Trainer('rls', warmup=20, updates_per_sample=0.0, sync_period_s=0.05, mode='thread', batch_rows=5,
+                 duty=0.2)
+    try:
+        stream = _toy_stream(200)
+        for a, b in zip(stream[:-1], stream[1:]):
+            tr.submit(np.array([a[1], a[2], a[3], a[4]]), np.array([b[1], b[2], b[3], b[4]]))
+        tr.flush()
+        got = None
+        for _ in range(100):
+            got = tr.request_state(timeout=30.0)
+            if got is not None and got[2]['n_updates'] > 0:
+                break
+            time.sleep(0.05)
+        assert got is not None and got[2]['n_updates'] > 0, got and got[2]
+    finally:
+        tr.stop()
+    for bad in (0.0, 1.5, -1.0):
+        with pytest.raises(OnlineError, match='duty'):
+            Trainer('rls', mode='thread', duty=bad)
+
+
 def test_trainer_bounded_handoff_counts_drops():
     tr = Trainer('rls', warmup=10, mode='thread', queue_size=2, batch_rows=1)
     tr.stop()                         # a worker that no longer drains its queue

@@ -131,6 +131,10 @@ PARAMETERS = (
     params.ParamSpec('trainer_priority', 'idle', 'CPU priority of the training process: idle = Linux '
                      'SCHED_IDLE (trains only on CPU time nothing else wants: the lowest latency), background = '
                      'nice 10, normal = the node\'s own', choices=('idle', 'background', 'normal'), read_only=True),
+    params.ParamSpec('trainer_duty', 1.0, 'at most this fraction of the wall time (of one core) is spent '
+                     'training: the worker rests after each burst of updates (1 = train continuously; lower '
+                     'leaves CPU to the rest of the computer and lowers this node\'s latency, at the cost of '
+                     'fewer updates per second)', range=(0.05, 1.0), read_only=True),
     params.ParamSpec('sync_period_s', 1.0, 'wall seconds between weight syncs from the training worker',
                      range=(0.05, 600.0), read_only=True),
     params.ParamSpec('qos_depth', 100, 'keep-last depth of the (best-effort) input subscriptions',
@@ -213,6 +217,7 @@ class IdentifierNode(Node):
                            diagnostics_window=p['diagnostics_window'], rudder_timeout=p['rudder_timeout'],
                            max_forward_jump=p['max_forward_jump_s'], lr_final_fraction=p['lr_final_fraction'],
                            seed=p['seed'], trainer_mode=p['trainer'], trainer_priority=p['trainer_priority'],
+                           trainer_duty=p['trainer_duty'],
                            sync_period_s=p['sync_period_s'])
         try:
             self.core = OnlineIdentifier(cfg, agent_initial=agent_initial, rls_initial=rls_initial)
