@@ -25,7 +25,7 @@ growth is below max(20 MB, 10 %). ``--json`` writes every sample and the verdict
 Executables: from a colcon install (``--install``, as ``ros2 run`` resolves them) or, by default,
 ``python -m ship_ident.ros.<name>_node`` of this checkout. DDS stays on loopback
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) in a domain of its own (``ROS_DOMAIN_ID`` if set).
-Nothing here is asserted: test/faults/test_soak_short.py runs a one-minute version and checks the
+Nothing here is asserted: test/faults/test_soak_short.py runs a 45-second version and checks the
 growth loosely.
 """
 import argparse

@@ -1,9 +1,9 @@
-"""The soak benchmark (benchmarks/soak.py), one minute: simulator -> identifier (training) ->
+"""The soak benchmark (benchmarks/soak.py), 45 seconds: simulator -> identifier (training) ->
 predictor with bad messages injected beside them, on the installed executables.
 
 Loose checks only (no timings): every node alive to the end and stopped cleanly, no traceback, the
 injected bad messages counted as rejections, the replay buffer within its size, and resident memory
-over the second half of the minute growing less than a generous bound.
+over the second half of the run growing less than a generous bound.
 """
 import json
 import subprocess
