@@ -547,10 +547,10 @@ def _lower_priority(priority: str) -> str:
     """Lower the calling process's CPU priority; returns what was applied.
 
     ``idle`` = Linux ``SCHED_IDLE``: the worker runs only on CPU time nobody else wants, and the
-    scheduler treats a core that runs nothing else as idle, so the node's (and its peers') wake-ups
-    land there at once instead of queueing behind it (benchmarks/latency.py: on 2 cores this halved
-    the state -> prediction latency against ``nice 10``). ``background`` = nice 10 (the fallback where
-    SCHED_IDLE is missing); ``normal`` = unchanged. Lowering one's own priority needs no privilege."""
+    scheduler treats a core that runs nothing else as idle, so other tasks' wake-ups may land there at
+    once (on the 2-core test machine its effect on the node's latency against ``nice 10`` was within
+    the run-to-run noise: docs/online.md). ``background`` = nice 10 (the fallback where SCHED_IDLE is
+    missing); ``normal`` = unchanged. Lowering one's own priority needs no privilege."""
     if priority == 'normal':
         return 'normal'
     if priority == 'idle' and hasattr(os, 'SCHED_IDLE'):
