@@ -129,7 +129,7 @@ PARAMETERS = (
     params.ParamSpec('trainer', 'process', 'where the agent trains: a spawned process (never holds this '
                      'node\'s GIL) or a thread', choices=('process', 'thread'), read_only=True),
     params.ParamSpec('trainer_priority', 'idle', 'CPU priority of the training process: idle = Linux '
-                     'SCHED_IDLE (trains only on CPU time nothing else wants: the lowest latency), background = '
+                     'SCHED_IDLE (trains only on CPU time nothing else wants), background = '
                      'nice 10, normal = the node\'s own', choices=('idle', 'background', 'normal'), read_only=True),
     params.ParamSpec('trainer_duty', 1.0, 'at most this fraction of the wall time (of one core) is spent '
                      'training: the worker rests after each burst of updates (1 = train continuously; lower '
