@@ -17,6 +17,12 @@ this module installs early handlers for both signals (:func:`install_early_signa
   stopping, or it has been stopped);
 * a node that installs handlers of its own (the simulator and the player do, before
   ``rclpy.init``) simply replaces these.
+
+A signal handler's exception can land where Python cannot raise it (a weakref callback or a
+``__del__`` during an import): Python then prints "Exception ignored ... Traceback" and carries on.
+So every stop signal is also recorded (:func:`stop_signal_received`, which each node's ``main()``
+checks once its own handlers are in place), and such a swallowed stop exception is dropped without
+the traceback (the record ends the run instead).
 """
 import os as _os
 import signal as _signal
@@ -24,6 +30,29 @@ import sys as _sys
 
 #: the console scripts of the nodes (setup.py entry points)
 NODE_ENTRY_POINTS = frozenset({'simulator', 'player', 'identifier', 'predictor'})
+
+_received = []          # the stop signals seen by the early handlers (and by note_stop_signal)
+
+
+class StopSignal(BaseException):
+    """Raised by a node's own signal handler to end what it is doing at once (e.g. reading a bag)."""
+
+
+def note_stop_signal(signum: int) -> None:
+    """Record a stop signal (a node's own handler calls this beside raising :class:`StopSignal`)."""
+    _received.append(signum)
+
+
+def stop_signal_received() -> bool:
+    """True once a SIGINT/SIGTERM was recorded: a node's ``main()`` stops at once (status 0) even if the
+    exception its handler raised was swallowed by Python (see the module docstring)."""
+    return bool(_received)
+
+
+def _quiet_unraisable(unraisable, _previous=_sys.unraisablehook):
+    if _received and isinstance(unraisable.exc_value, (SystemExit, KeyboardInterrupt, StopSignal)):
+        return                                # our stop, swallowed where it could not be raised: recorded
+    _previous(unraisable)
 
 
 def _rclpy_handles(sig: str) -> bool:
@@ -39,6 +68,7 @@ def _rclpy_handles(sig: str) -> bool:
 
 
 def _early_handler(signum, frame):
+    _received.append(signum)
     if signum == _signal.SIGINT and _rclpy_handles('SIGINT'):
         raise KeyboardInterrupt               # Python's default, as the nodes spinning under rclpy expect
     if signum == _signal.SIGTERM and _rclpy_handles('SIGTERM'):
@@ -55,6 +85,7 @@ def install_early_signal_handlers() -> bool:
             return False
         _signal.signal(_signal.SIGINT, _early_handler)
         _signal.signal(_signal.SIGTERM, _early_handler)
+        _sys.unraisablehook = _quiet_unraisable
         return True
     except (ValueError, OSError):             # not the main thread, or no signals here
         return False

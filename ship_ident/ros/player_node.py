@@ -77,6 +77,7 @@ from ship_ident.bagio.estimate import NS, estimate
 from ship_ident.bagio.read import (SETTING_CHOICES, SETTING_HELP, SETTING_RANGES, ExtractSettings,
                                    SensorDecoder, check_topics, open_bag, read_sensors)
 from ship_ident.errors import ShipIdentError
+import ship_ident.ros as ship_ident_ros
 from ship_ident.ros import conversions as cv
 from ship_ident.ros import params
 
@@ -466,7 +467,7 @@ class PlayerNode(Node):
         return ok
 
 
-class _Stop(BaseException):
+class _Stop(ship_ident_ros.StopSignal):
     """SIGINT or SIGTERM while the node is being built (reading the bag, which may take a while)."""
 
 
@@ -484,12 +485,17 @@ def main(args=None):
 
     def on_signal(signum, frame):
         stop.append(signum)
+        ship_ident_ros.note_stop_signal(signum)
         if building[0]:
             building[0] = False
             raise _Stop
 
     # before rclpy.init, which (asked to install no handlers of its own) leaves these alone
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    if sys.unraisablehook is sys.__unraisablehook__:      # run in-process (tests): drop a swallowed _Stop too
+        sys.unraisablehook = ship_ident_ros._quiet_unraisable
+    if ship_ident_ros.stop_signal_received():             # a stop during the imports that Python swallowed
+        stop.append(signal.SIGINT)
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except params.RCLError as exc:               # a malformed --ros-args rule or params file

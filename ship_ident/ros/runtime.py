@@ -16,6 +16,7 @@ from rclpy.callback_groups import CallbackGroup
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
+import ship_ident.ros as ship_ident_ros
 from ship_ident.errors import ShipIdentError
 
 
@@ -115,9 +116,12 @@ def run(node_name: str, make_node, args=None, finish=None) -> int:
             print(f'{node_name}: error: {exc}', file=sys.stderr)
             return 2
         stop, previous = install_stop_handlers()
+        if ship_ident_ros.stop_signal_received():     # a stop during the imports that Python swallowed
+            stop.append(signal.SIGINT)
         try:
-            node = make_node()
             if not stop:
+                node = make_node()
+            if node is not None and not stop:
                 spin_until_signalled(node, stop, lambda exc: count_and_log(node, exc))
         except ShipIdentError as exc:
             print(f'{node_name}: error: {exc}', file=sys.stderr)

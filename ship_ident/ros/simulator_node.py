@@ -69,6 +69,7 @@ from std_msgs.msg import Float64
 
 from ship_ident.errors import ShipIdentError
 from ship_ident.maneuvers import ManeuverRun     # the core (no rclpy); ManeuverError on bad input
+import ship_ident.ros as ship_ident_ros
 from ship_ident.ros import conversions as cv
 from ship_ident.ros import params
 
@@ -299,6 +300,8 @@ def main(args=None):
     # made a signal during the imports a clean exit 0.
     previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
                 for sig in (signal.SIGINT, signal.SIGTERM)}
+    if ship_ident_ros.stop_signal_received():    # a stop during the imports that Python swallowed
+        stop.append(signal.SIGINT)
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except params.RCLError as exc:               # a malformed --ros-args rule or params file

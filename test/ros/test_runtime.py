@@ -1,0 +1,65 @@
+"""ship_ident.ros start-up signal handling and ship_ident.ros.runtime, in subprocesses.
+
+A signal handler's exception can land where Python cannot raise it (a weakref callback, a
+``__del__``; seen in CI: a SIGINT 0.3 s after the player started, inside importlib's module-lock
+callback): Python prints "Exception ignored ... Traceback" and goes on. The stop must still happen,
+without the traceback."""
+import subprocess
+import sys
+
+from ros_testing import ros_env
+
+SWALLOWED = r'''
+import sys
+sys.argv[0] = '/opt/ros/lib/ship_ident/{entry}'      # as a node's console script: early handlers
+import signal, weakref
+import ship_ident.ros as r
+assert r._early_handler in (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+
+class A:
+    pass
+
+a = A()
+w = weakref.ref(a, lambda _: r._early_handler(signal.SIGTERM, None))   # raises SystemExit in the callback
+del a                                                                  # ... where Python cannot raise it
+print('still running; recorded:', r.stop_signal_received(), flush=True)
+{then}
+'''
+
+RUN = r'''
+from ship_ident.ros import runtime
+built = []
+rc = runtime.run('identifier', lambda: built.append(1))
+print('rc', rc, 'built', len(built))
+'''
+
+
+def _run(code):
+    return subprocess.run([sys.executable, '-c', code], env=ros_env(), capture_output=True, text=True, timeout=120)
+
+
+def test_swallowed_start_up_stop_is_recorded_without_a_traceback():
+    p = _run(SWALLOWED.format(entry='predictor', then=''))
+    assert p.returncode == 0, p.stderr
+    assert 'still running; recorded: True' in p.stdout, p.stdout
+    assert 'Traceback' not in p.stderr and 'Exception ignored' not in p.stderr, p.stderr
+
+
+def test_runtime_run_stops_at_once_after_a_swallowed_stop():
+    """main() of the identifier and predictor (runtime.run): a recorded stop means the node is not even
+    built, status 0."""
+    p = _run(SWALLOWED.format(entry='identifier', then=RUN))
+    assert p.returncode == 0, p.stderr
+    assert 'rc 0 built 0' in p.stdout, (p.stdout, p.stderr)
+    assert 'Traceback' not in p.stderr, p.stderr
+
+
+def test_other_unraisable_errors_are_still_reported():
+    code = SWALLOWED.format(entry='simulator', then='''
+class B:
+    def __del__(self):
+        raise ValueError('a real bug')
+b = B(); del b
+''')
+    p = _run(code)
+    assert 'a real bug' in p.stderr, p.stderr
