@@ -55,6 +55,13 @@ def _quiet_unraisable(unraisable, _previous=_sys.unraisablehook):
     _previous(unraisable)
 
 
+def quiet_swallowed_stops() -> None:
+    """Drop (without the traceback) a stop exception Python swallowed once the stop is recorded;
+    any other unraisable error is reported as before. Idempotent."""
+    if _sys.unraisablehook is not _quiet_unraisable:
+        _sys.unraisablehook = _quiet_unraisable
+
+
 def _rclpy_handles(sig: str) -> bool:
     """True while rclpy's own handler for ``sig`` ('SIGINT' or 'SIGTERM') is installed.
 
@@ -85,7 +92,7 @@ def install_early_signal_handlers() -> bool:
             return False
         _signal.signal(_signal.SIGINT, _early_handler)
         _signal.signal(_signal.SIGTERM, _early_handler)
-        _sys.unraisablehook = _quiet_unraisable
+        quiet_swallowed_stops()
         return True
     except (ValueError, OSError):             # not the main thread, or no signals here
         return False

@@ -68,7 +68,7 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from ship_ident.errors import ShipIdentError
-from ship_ident.online import OnlineConfig, OnlineIdentifier
+from ship_ident.online import TRAINER_PRIORITIES, OnlineConfig, OnlineIdentifier
 from ship_ident.ros import conversions as cv
 from ship_ident.ros import params, runtime
 
@@ -130,7 +130,7 @@ PARAMETERS = (
                      'node\'s GIL) or a thread', choices=('process', 'thread'), read_only=True),
     params.ParamSpec('trainer_priority', 'idle', 'CPU priority of the training process: idle = Linux '
                      'SCHED_IDLE (trains only on CPU time nothing else wants), background = '
-                     'nice 10, normal = the node\'s own', choices=('idle', 'background', 'normal'), read_only=True),
+                     'nice 10, normal = the node\'s own', choices=TRAINER_PRIORITIES, read_only=True),
     params.ParamSpec('trainer_duty', 1.0, 'at most this fraction of the wall time (of one core) is spent '
                      'training: the worker rests after each burst of updates (1 = train continuously; lower '
                      'leaves CPU to the rest of the computer and lowers this node\'s latency, at the cost of '
@@ -232,7 +232,7 @@ class IdentifierNode(Node):
         self.pub_pred = self.create_publisher(TwistStamped, 'ship/prediction', qos_out)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(TwistStamped, 'ship/state', self._on_state, qos_in)
-        polled = runtime.PolledGroup()      # taken by _take_inputs, never woken for by the executor
+        polled = runtime.PolledGroup()      # taken by runtime.take_polled, never woken for by the executor
         self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in,
                                                    callback_group=polled)
         self.sub_odom = self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in,
@@ -269,24 +269,18 @@ class IdentifierNode(Node):
     def _on_rudder(self, msg: Float64, info):
         self.core.on_rudder(cv.rudder_from_ros(msg.data), info.get('source_timestamp') or None)
 
-    def _take_inputs(self, rudder_only=False):
-        """Take the rudder and odometry messages waiting (their subscriptions are polled, never
-        dispatched by the executor): the rudder at each state, so that the state is paired with the
-        rudder held when it was published, and both from a 10 Hz timer, so that they are counted (and
-        the rudder held) while no states come."""
-        subs = ((self.sub_rudder, self._on_rudder), (self.sub_odom, self._on_odom))
-        for sub, cb in subs[:1] if rudder_only else subs:
-            try:
-                runtime.take_queued(sub, cb)
-            except Exception as exc:      # a message rclpy cannot convert: counted, the rest still taken
-                runtime.count_and_log(self, exc)
+    def _take_inputs(self):
+        """The 10 Hz timer: take the rudder and odometry messages waiting (their subscriptions are
+        polled, never dispatched by the executor), so that they are counted while no state comes."""
+        runtime.take_polled(self, (self.sub_rudder, self._on_rudder), (self.sub_odom, self._on_odom))
 
     def _on_odom(self, msg: Odometry, info=None):
         self.n_odom += 1
 
     def _on_state(self, msg: TwistStamped, info):
         t0 = time.perf_counter()
-        self._take_inputs(rudder_only=True)
+        # the rudders published before this state, so that it is paired with the one held then
+        runtime.take_polled(self, (self.sub_rudder, self._on_rudder))
         if msg.header.stamp.nanosec >= 1_000_000_000:     # not a valid builtin_interfaces/Time
             self.core.reject_state('bad_stamp')
             return

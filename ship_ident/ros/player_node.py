@@ -52,7 +52,6 @@ SIGINT or SIGTERM stop it cleanly at any moment (status 0), also while it reads 
 """
 import importlib
 import math
-import signal
 import sys
 import time
 from dataclasses import fields
@@ -79,7 +78,7 @@ from ship_ident.bagio.read import (SETTING_CHOICES, SETTING_HELP, SETTING_RANGES
 from ship_ident.errors import ShipIdentError
 import ship_ident.ros as ship_ident_ros
 from ship_ident.ros import conversions as cv
-from ship_ident.ros import params
+from ship_ident.ros import params, runtime
 
 NODE_NAME = 'player'
 
@@ -480,28 +479,21 @@ def main(args=None):
     built (the bag is read and estimated) the signal ends that at once. Before ``main()`` (the
     imports), ship_ident.ros's start-up handlers make a signal a clean exit 0.
     """
-    stop = []
     building = [False]
 
-    def on_signal(signum, frame):
-        stop.append(signum)
-        ship_ident_ros.note_stop_signal(signum)
+    def end_building(signum):
         if building[0]:
             building[0] = False
             raise _Stop
 
     # before rclpy.init, which (asked to install no handlers of its own) leaves these alone
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    if sys.unraisablehook is sys.__unraisablehook__:      # run in-process (tests): drop a swallowed _Stop too
-        sys.unraisablehook = ship_ident_ros._quiet_unraisable
-    if ship_ident_ros.stop_signal_received():             # a stop during the imports that Python swallowed
-        stop.append(signal.SIGINT)
+    stop, previous = runtime.install_stop_handlers(also=end_building)
+    ship_ident_ros.quiet_swallowed_stops()       # a _Stop raised where Python cannot: no traceback
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except params.RCLError as exc:               # a malformed --ros-args rule or params file
         print(f'{NODE_NAME}: error: {params.rcl_error_text(exc)}', file=sys.stderr)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        runtime.restore_handlers(previous)
         return 2
     rc = 0
     node = None
@@ -533,8 +525,7 @@ def main(args=None):
             node.close()
             node.destroy_node()
         rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        runtime.restore_handlers(previous)
     return rc
 
 

@@ -152,7 +152,7 @@ class PredictorNode(Node):
         self.pub_path = self.create_publisher(Path, 'ship/predicted_path', 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(TwistStamped, 'ship/state', self._on_state, qos_in)
-        polled = runtime.PolledGroup()      # taken by _take_inputs, never woken for by the executor
+        polled = runtime.PolledGroup()      # taken by runtime.take_polled, never woken for by the executor
         self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in,
                                                    callback_group=polled)
         self.sub_odom = self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in,
@@ -196,16 +196,10 @@ class PredictorNode(Node):
             return
         self._odom.append((cv.stamp_to_sec(st), x, y, psi, msg.header.frame_id or 'odom'))
 
-    def _take_inputs(self, rudder_only=False):
-        """Take the rudder and odometry messages waiting (their subscriptions are polled, never
-        dispatched by the executor): the rudder at each state, the odometry when a path is due, both
-        from a 10 Hz timer."""
-        subs = ((self.sub_rudder, self._on_rudder), (self.sub_odom, self._on_odom))
-        for sub, cb in subs[:1] if rudder_only else subs:
-            try:
-                runtime.take_queued(sub, cb)
-            except Exception as exc:      # a message rclpy cannot convert: counted, the rest still taken
-                runtime.count_and_log(self, exc)
+    def _take_inputs(self):
+        """The 10 Hz timer: take the rudder and odometry messages waiting (their subscriptions are
+        polled, never dispatched by the executor), so that they are counted while no state comes."""
+        runtime.take_polled(self, (self.sub_rudder, self._on_rudder), (self.sub_odom, self._on_odom))
 
     def _model_input(self, t: float, s: np.ndarray) -> np.ndarray:
         if self.context_length == 1:
@@ -219,7 +213,8 @@ class PredictorNode(Node):
         return np.asarray(w)
 
     def _on_state(self, msg: TwistStamped, info):
-        self._take_inputs(rudder_only=True)
+        # the rudders published before this state, so that it is paired with the one held then
+        runtime.take_polled(self, (self.sub_rudder, self._on_rudder))
         if msg.header.stamp.nanosec >= 1_000_000_000:     # not a valid builtin_interfaces/Time
             self.former.reject('bad_stamp')
             return
@@ -252,7 +247,7 @@ class PredictorNode(Node):
             self._publish_path(t, ev.s, h)
 
     def _publish_path(self, t: float, s: np.ndarray, horizon: int):
-        self._take_inputs()
+        runtime.take_polled(self, (self.sub_odom, self._on_odom))
         pose = None
         for o in reversed(self._odom):
             if o[0] <= t + 1e-6:

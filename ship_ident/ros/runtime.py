@@ -53,6 +53,16 @@ def take_queued(sub, callback, limit=1000) -> int:
     return n
 
 
+def take_polled(node, *subscriptions) -> None:
+    """Take what waits on each ``(subscription, callback)`` of a :class:`PolledGroup`; a message
+    rclpy cannot convert is counted and logged (:func:`count_and_log`) and the rest still taken."""
+    for sub, callback in subscriptions:
+        try:
+            take_queued(sub, callback)
+        except Exception as exc:      # noqa: BLE001 - counted and logged, the node stays up
+            count_and_log(node, exc)
+
+
 def model_dir_check(text):
     """Parameter check of a model directory path: None when acceptable, else the reason."""
     if '\x00' in text:
@@ -63,12 +73,26 @@ def model_dir_check(text):
     return None
 
 
-def install_stop_handlers():
-    """SIGINT/SIGTERM append to the returned list. Returns (stop list, previous handlers)."""
-    stop = []
-    previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
-                for sig in (signal.SIGINT, signal.SIGTERM)}
+def install_stop_handlers(also=None):
+    """Make SIGINT/SIGTERM append to the returned ``stop`` list (and record the signal for
+    :func:`ship_ident.ros.stop_signal_received`), then call ``also(signum)`` if given (which may raise
+    a :class:`ship_ident.ros.StopSignal`). A stop recorded before, e.g. one Python swallowed during the
+    imports, is in ``stop`` already. Returns (stop, previous handlers for :func:`restore_handlers`)."""
+    stop = [signal.SIGINT] if ship_ident_ros.stop_signal_received() else []
+
+    def on_signal(signum, frame):
+        stop.append(signum)
+        ship_ident_ros.note_stop_signal(signum)
+        if also is not None:
+            also(signum)
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     return stop, previous
+
+
+def restore_handlers(previous) -> None:
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
 
 
 def spin_until_signalled(node, stop, on_error):
@@ -116,8 +140,6 @@ def run(node_name: str, make_node, args=None, finish=None) -> int:
             print(f'{node_name}: error: {exc}', file=sys.stderr)
             return 2
         stop, previous = install_stop_handlers()
-        if ship_ident_ros.stop_signal_received():     # a stop during the imports that Python swallowed
-            stop.append(signal.SIGINT)
         try:
             if not stop:
                 node = make_node()
@@ -137,6 +159,5 @@ def run(node_name: str, make_node, args=None, finish=None) -> int:
             except Exception:
                 pass
         rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        restore_handlers(previous)
     return rc

@@ -48,7 +48,6 @@ stopped. SIGINT or SIGTERM stop it cleanly (status 0). A bad parameter value is 
 stderr and exit status 2.
 """
 import math
-import signal
 import sys
 import time
 
@@ -69,9 +68,8 @@ from std_msgs.msg import Float64
 
 from ship_ident.errors import ShipIdentError
 from ship_ident.maneuvers import ManeuverRun     # the core (no rclpy); ManeuverError on bad input
-import ship_ident.ros as ship_ident_ros
 from ship_ident.ros import conversions as cv
-from ship_ident.ros import params
+from ship_ident.ros import params, runtime
 
 NODE_NAME = 'simulator'
 
@@ -292,22 +290,17 @@ def main(args=None):
     spin loop (``spin_once`` with a 0.1 s timeout) checks, so the node is always destroyed and rclpy
     shut down in order, whatever the executor was doing when the signal came.
     """
-    stop = []
     rc = 0
     node = None
     # before rclpy.init (asked to install no handlers of its own, it leaves these alone): a signal
     # during the init is honoured right after it. Until here, ship_ident.ros's start-up handlers
     # made a signal during the imports a clean exit 0.
-    previous = {sig: signal.signal(sig, lambda signum, frame: stop.append(signum))
-                for sig in (signal.SIGINT, signal.SIGTERM)}
-    if ship_ident_ros.stop_signal_received():    # a stop during the imports that Python swallowed
-        stop.append(signal.SIGINT)
+    stop, previous = runtime.install_stop_handlers()
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except params.RCLError as exc:               # a malformed --ros-args rule or params file
         print(f'{NODE_NAME}: error: {params.rcl_error_text(exc)}', file=sys.stderr)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        runtime.restore_handlers(previous)
         return 2
     try:
         if stop:
@@ -327,8 +320,7 @@ def main(args=None):
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+        runtime.restore_handlers(previous)
     return rc
 
 
