@@ -423,19 +423,23 @@ class IdentifierNode(Node):
         return jobs, meta
 
     def _write(self, jobs, meta) -> str:
+        """Save, then set ``save_status`` and only after it ``n_saves``: /diagnostics (another thread)
+        never shows a new save count beside the previous save's status."""
         from ship_ident.model_io import save_model
         if not jobs:
-            return 'nothing to save yet (warming up)'
+            self.save_status = 'nothing to save yet (warming up)'
+            return self.save_status
         done = []
         for path, m in jobs:
             save_model(path, m, meta)
             done.append(os.path.basename(path))
+        self.save_status = f'ok: saved {", ".join(done)} at {time.strftime("%H:%M:%S")}'
         self.n_saves += 1
-        return f'ok: saved {", ".join(done)} at {time.strftime("%H:%M:%S")}'
+        return self.save_status
 
     def _save_worker(self, jobs, meta):
         try:
-            self.save_status = self._write(jobs, meta)
+            self._write(jobs, meta)
         except ShipIdentError as exc:
             self.save_status = f'error: {exc}'
             self.get_logger().error(f'save failed: {exc}', throttle_duration_sec=30.0)
@@ -479,7 +483,7 @@ class IdentifierNode(Node):
                 self.core.apply_agent_weights()
         jobs, meta = self._snapshot()
         try:
-            self.save_status = self._write(jobs, meta)
+            self._write(jobs, meta)
         except Exception as exc:
             self.save_status = f'error: {exc}'
         return self.save_status
@@ -493,7 +497,7 @@ class IdentifierNode(Node):
             self._save_thread.join(30.0)
         try:
             jobs, meta = self._snapshot()
-            self.save_status = self._write(jobs, meta)
+            self._write(jobs, meta)
             response.success = self.save_status.startswith('ok')
             response.message = self.save_status
         except Exception as exc:

@@ -418,10 +418,12 @@ def _readonly(path: Path):
 
 
 def _full_disk(path: Path):
-    """A directory on a full filesystem: a 1 MiB tmpfs (as root) filled up; returns (dir, undo).
+    """A directory on a full filesystem: a 4 MiB tmpfs (as root) filled up; returns (dir, undo).
+    4 MiB: once the filler is gone, room for the atomic swap's two copies of both models (the agent's
+    is about 0.55 MB; with 1 MiB the second save after the space came back failed again).
     Without root, the node is started under RLIMIT_FSIZE instead (see _fsize_limit)."""
     path.mkdir()
-    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=1m', 'tmpfs', str(path)], capture_output=True, text=True)
+    r = subprocess.run(['mount', '-t', 'tmpfs', '-o', 'size=4m', 'tmpfs', str(path)], capture_output=True, text=True)
     if r.returncode != 0:
         return None, lambda: None
     filler = path / 'filler'
