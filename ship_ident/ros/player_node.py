@@ -63,7 +63,6 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from builtin_interfaces.msg import Time
@@ -489,11 +488,7 @@ def main(args=None):
     # before rclpy.init, which (asked to install no handlers of its own) leaves these alone
     stop, previous = runtime.install_stop_handlers(also=end_building)
     ship_ident_ros.quiet_swallowed_stops()       # a _Stop raised where Python cannot: no traceback
-    try:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    except params.RCLError as exc:               # a malformed --ros-args rule or params file
-        print(f'{NODE_NAME}: error: {params.rcl_error_text(exc)}', file=sys.stderr)
-        runtime.restore_handlers(previous)
+    if not runtime.init_or_report(NODE_NAME, args, previous):
         return 2
     rc = 0
     node = None

@@ -18,6 +18,7 @@ from rclpy.signals import SignalHandlerOptions
 
 import ship_ident.ros as ship_ident_ros
 from ship_ident.errors import ShipIdentError
+from ship_ident.ros import params
 
 
 class PolledGroup(CallbackGroup):
@@ -93,6 +94,19 @@ def install_stop_handlers(also=None):
 def restore_handlers(previous) -> None:
     for sig, handler in previous.items():
         signal.signal(sig, handler)
+
+
+def init_or_report(node_name: str, args, previous) -> bool:
+    """``rclpy.init`` without rclpy's signal handlers (the caller installed its own, ``previous`` being
+    what they replaced). A malformed ``--ros-args`` rule or params file is one error line, the
+    handlers are restored and False is returned (the caller exits with status 2)."""
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+        return True
+    except params.RCLError as exc:
+        print(f'{node_name}: error: {params.rcl_error_text(exc)}', file=sys.stderr)
+        restore_handlers(previous)
+        return False
 
 
 def spin_until_signalled(node, stop, on_error):

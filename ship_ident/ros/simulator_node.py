@@ -57,7 +57,6 @@ from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from builtin_interfaces.msg import Time
@@ -296,11 +295,7 @@ def main(args=None):
     # during the init is honoured right after it. Until here, ship_ident.ros's start-up handlers
     # made a signal during the imports a clean exit 0.
     stop, previous = runtime.install_stop_handlers()
-    try:
-        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    except params.RCLError as exc:               # a malformed --ros-args rule or params file
-        print(f'{NODE_NAME}: error: {params.rcl_error_text(exc)}', file=sys.stderr)
-        runtime.restore_handlers(previous)
+    if not runtime.init_or_report(NODE_NAME, args, previous):
         return 2
     try:
         if stop:
