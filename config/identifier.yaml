@@ -21,6 +21,7 @@ identifier:
     trainer: process         # process | thread: where the agent trains
     trainer_priority: idle   # idle (SCHED_IDLE: trains on spare CPU only) | background (nice 10) | normal
     trainer_duty: 1.0        # at most this fraction of wall time (one core) spent training (the worker rests between bursts)
+    trainer_between_states: true   # the worker times its updates to fall between states (lower latency)
     sync_period_s: 1.0       # wall seconds between weight syncs from the training worker
     qos_depth: 100           # keep-last depth of the best-effort input subscriptions
     diagnostics_period_s: 1.0 # wall seconds between /diagnostics messages

@@ -566,10 +566,93 @@ def _lower_priority(priority: str) -> str:
         return 'normal'
 
 
+class StateGate:
+    """Tells the training worker when the node's next state is due, so that its updates fall between
+    states instead of across their arrival.
+
+    A few doubles in shared memory (a ``multiprocessing.RawArray``: a spawned worker reads what the
+    node writes, without a message or a lock): ``busy`` (the arrival time of the state being handled,
+    0 = none), ``seq`` (states handled so far), ``due`` (when the next state is expected,
+    ``time.monotonic()`` s, a system-wide clock), ``period`` (the median interval of the last
+    arrivals, wall time; 0 = no regular stream), ``handle`` (how long handling a state takes, s) and
+    ``computing`` (1 while the worker runs an update; read by the node's diagnostics). The node calls
+    :meth:`arrived` when a state comes in and :meth:`done` once its prediction is published; the
+    worker calls :meth:`wait_for_slot` before each burst of updates.
+
+    Why: on the 2-core test machine a worker computing while the node handled a state made the
+    node's ``publish()`` take 0.7-1 ms of wall time for 0.08 ms of its CPU time, even with the worker
+    at ``SCHED_IDLE`` (no CPU priority cured it: docs/online.md); not computing then does.
+    """
+
+    BUSY, SEQ, DUE, PERIOD, HANDLE, COMPUTING = range(6)
+    MIN_PAUSE_S = 0.05        # the worker waits at most max(this, 2.5 periods) for one slot
+    STALE_BUSY_S = 0.05       # a state "being handled" for longer (an exception on the way) is ignored
+
+    def __init__(self, shared=None, keep: int = 16):
+        if shared is None:
+            import multiprocessing as mp
+            shared = mp.RawArray('d', 6)
+        self.shared = shared
+        self._arrivals = deque(maxlen=keep + 1)
+        self._since = 0.0
+
+    # -- the node's side (its executor thread) ---------------------------------------------------
+    def arrived(self, now: Optional[float] = None) -> None:
+        now = time.monotonic() if now is None else now
+        a = self._arrivals
+        if a and now - a[-1] > 1.0:       # the stream paused: its old rhythm means nothing
+            a.clear()
+        a.append(now)
+        self._since = now
+        self.shared[self.BUSY] = now
+
+    def done(self, now: Optional[float] = None) -> None:
+        now = time.monotonic() if now is None else now
+        sh, a = self.shared, self._arrivals
+        if len(a) >= 3:
+            per = float(np.median(np.diff(np.asarray(a))))
+            sh[self.PERIOD] = per
+            sh[self.DUE] = a[-1] + per
+        else:
+            sh[self.PERIOD] = 0.0
+        if self._since:
+            sh[self.HANDLE] += 0.1 * (min(now - self._since, 0.05) - sh[self.HANDLE])
+        sh[self.SEQ] += 1.0
+        sh[self.BUSY] = 0.0
+
+    # -- the worker's side ------------------------------------------------------------------------
+    def wait_for_slot(self, need: float, margin: float = 5e-4, poll: float = 2.5e-4) -> Tuple[float, float]:
+        """Wait until ``need`` seconds of work fit before the next state is due, or until a state
+        has just been handled (the longest gap before the next one starts then, so at least one burst
+        per state goes through even when it does not fit). Returns at once when no regular stream
+        comes or the next state is overdue by two periods. Returns ``(waited, available)``: the
+        seconds waited and those left before the next state is due (``inf`` = no stream)."""
+        sh = self.shared
+        t0 = now = time.monotonic()
+        seq0 = sh[self.SEQ]
+        end = t0 + max(self.MIN_PAUSE_S, 2.5 * sh[self.PERIOD])
+        while now < end:
+            busy = sh[self.BUSY]
+            if busy > 0.0 and now - busy < self.STALE_BUSY_S:
+                time.sleep(poll)                     # a state is being handled right now
+                now = time.monotonic()
+                continue
+            per, due = sh[self.PERIOD], sh[self.DUE]
+            if per <= 0.0 or now > due + 2.0 * per:
+                return now - t0, math.inf            # no regular stream (or it stopped)
+            slack = margin + 0.1 * per
+            if sh[self.SEQ] != seq0 or now + need + slack <= due:
+                return now - t0, max(0.0, due - slack - now)
+            wake = due + sh[self.HANDLE] - poll       # about when the next state will have been handled
+            time.sleep(min(max(wake - now, poll), end - now))
+            now = time.monotonic()
+        return now - t0, 0.0
+
+
 def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: dict, initial,
                   updates_per_sample: float, sync_period_s: float, burst: int, warmup: int,
                   torch_threads: int, in_process: bool, parent_pid: int, idle_pause_s: float,
-                  priority: str = 'idle', duty: float = 1.0):
+                  priority: str = 'idle', duty: float = 1.0, gate_shared=None, between_states: bool = False):
     """Body of the training worker (a process or a thread). Never raises: errors go to ``out_q``.
 
     The method fits its own normalisation on its first transitions (``per-ddpg``: its ``warmup``
@@ -578,7 +661,9 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
     With ``updates_per_sample`` = 0 it updates continuously while transitions keep coming (it pauses
     when none arrived for ``idle_pause_s``), otherwise it spends that many updates per transition.
     ``duty`` < 1 rests after each burst of updates so that training takes at most that fraction of
-    the wall time (of one core).
+    the wall time (of one core). ``gate_shared`` is a :class:`StateGate`'s memory: the loop marks
+    there when it computes, and with ``between_states`` each burst is started only when it fits before the node's next state is due, or right after a state was handled,
+    and holds as many updates as fit (at least one).
     """
     try:
         if in_process:
@@ -647,7 +732,8 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
                 return
             msg = ('state', reason, cfg, tensors,
                    {**stats, **buffer_stats(), 'n_observed': n_obs, 'n_updates': n_updates,
-                    'updates_per_s': updates_per_s, 'train_s': t_train})
+                    'updates_per_s': updates_per_s, 'train_s': t_train, 'paused_s': t_paused,
+                    'update_ms': update_s * 1e3})
             if reason == 'periodic':
                 try:
                     out_q.put_nowait(msg)
@@ -658,6 +744,10 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
             dirty = False
 
         rest_until = 0.0       # duty cycle: no update before this (monotonic s)
+        gate = StateGate(gate_shared) if gate_shared is not None else None
+        wait_gate = gate if between_states else None
+        update_s = 0.005       # running estimate of one update's duration (s), for the gate
+        t_paused = 0.0         # s spent waiting for a slot between states
 
         def can_update(now):
             if not warm or now < rest_until:
@@ -713,9 +803,19 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
             now = time.monotonic()
             if can_update(now):
                 k = burst if updates_per_sample == 0 else int(min(burst, credit))
+                if wait_gate is not None:
+                    waited, available = wait_gate.wait_for_slot(1.25 * update_s)
+                    t_paused += waited
+                    if available < math.inf:      # as many updates as fit before the next state, >= 1
+                        k = max(1, min(k, int(available / (1.25 * update_s))))
+                if gate is not None:
+                    gate.shared[gate.COMPUTING] = 1.0
                 t0 = time.perf_counter()
                 st = method.update(k)
                 spent = time.perf_counter() - t0
+                if gate is not None:
+                    gate.shared[gate.COMPUTING] = 0.0
+                update_s += 0.1 * (spent / k - update_s)
                 t_train += spent
                 if duty < 1.0:
                     rest_until = time.monotonic() + spent * (1.0 - duty) / duty
@@ -731,6 +831,8 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
                 updates_per_s = (n_updates - rate_n0) / (now - rate_t0)
                 rate_t0, rate_n0 = now, n_updates
             if warm and dirty and now - last_sync >= sync_period_s:
+                if wait_gate is not None:
+                    t_paused += wait_gate.wait_for_slot(2.0 * update_s)[0]    # get_state + pickling: ~ an update
                 last_sync = now
                 send_state('periodic')
     except BaseException as exc:   # report, never hang the node
@@ -747,14 +849,16 @@ class Trainer:
     ``mode='thread'`` uses a thread (the GIL is shared: measure before choosing it).
     Transitions go through a bounded queue (``queue_size`` batches; a full queue drops the batch
     and counts it); weights come back every ``sync_period_s`` as ``(config, tensors)``, from which the
-    caller rebuilds its own predict-side copy (:meth:`poll`).
+    caller rebuilds its own predict-side copy (:meth:`poll`). With ``between_states`` (default) the
+    caller marks each state's arrival and the end of its handling (:meth:`state_arrived`,
+    :meth:`state_done`) and the worker times its updates to fall between states (:class:`StateGate`).
     """
 
     def __init__(self, method_name: str, seed: int = 0, hyperparameters: Optional[dict] = None,
                  initial=None, updates_per_sample: float = 0.0, sync_period_s: float = 1.0, burst: int = 4,
                  warmup: int = 300, mode: str = 'process', queue_size: int = 64, batch_rows: int = 256,
                  torch_threads: int = 1, idle_pause_s: float = 5.0, priority: str = 'idle',
-                 duty: float = 1.0):
+                 duty: float = 1.0, between_states: bool = True):
         if mode not in ('process', 'thread'):
             raise OnlineError(f'trainer mode must be process or thread, got {mode!r}')
         if priority not in TRAINER_PRIORITIES:
@@ -771,9 +875,11 @@ class Trainer:
         self.sent_rows = 0
         self.error: Optional[str] = None
         self.last_stats: dict = {}
+        self.gate = StateGate()           # where the worker shows it computes (and, between_states, waits)
+        self.between_states = bool(between_states)
         args = (method_name, int(seed), dict(hyperparameters or {}), initial, float(updates_per_sample),
                 float(sync_period_s), int(burst), int(warmup), int(torch_threads), mode == 'process', os.getpid(),
-                float(idle_pause_s), priority, float(duty))
+                float(idle_pause_s), priority, float(duty), self.gate.shared, self.between_states)
         if mode == 'process':
             import multiprocessing as mp
             ctx = mp.get_context('spawn')
@@ -797,6 +903,14 @@ class Trainer:
     @property
     def alive(self) -> bool:
         return self._worker.is_alive()
+
+    def state_arrived(self) -> bool:
+        """Mark a state's arrival; True if the worker was computing an update at that moment."""
+        self.gate.arrived()
+        return self.gate.shared[StateGate.COMPUTING] > 0.0
+
+    def state_done(self) -> None:
+        self.gate.done()
 
     def submit(self, s: np.ndarray, s_next: np.ndarray) -> None:
         """Queue one transition locally; :meth:`flush` (called from :meth:`poll`, or when
@@ -934,6 +1048,7 @@ class OnlineConfig:
     trainer_mode: str = 'process'       # process | thread
     trainer_priority: str = 'idle'      # idle (SCHED_IDLE) | background (nice 10) | normal; process mode only
     trainer_duty: float = 1.0           # at most this fraction of wall time (one core) spent training
+    trainer_between_states: bool = True  # the worker's updates fall between states (StateGate)
     sync_period_s: float = 1.0
     update_burst: int = 4
     best_margin: float = 0.1
@@ -1004,7 +1119,8 @@ class OnlineIdentifier:
                                        initial=agent_initial, updates_per_sample=c.updates_per_sample,
                                        sync_period_s=c.sync_period_s, burst=c.update_burst,
                                        warmup=c.warmup_samples, mode=c.trainer_mode,
-                                       priority=c.trainer_priority, duty=c.trainer_duty)
+                                       priority=c.trainer_priority, duty=c.trainer_duty,
+                                       between_states=c.trainer_between_states)
         self.selector = BestSelector([n for n in (self.agent_label, 'rls') if n], margin=c.best_margin,
                                      patience=c.best_patience)
         self.resumed = agent_initial is not None or rls_initial is not None
@@ -1021,6 +1137,8 @@ class OnlineIdentifier:
         self.agent_syncs = 0
         self._agent_weights = None
         self._todo = None
+        self._state_open = False      # the trainer was told a state arrived and not yet that it is done
+        self.n_arrivals_during_update = 0     # states that came while the worker was computing an update
         if self.resumed:
             for m in (self.agent, self.rls):
                 if m is not None and m.scaler.fitted:
@@ -1057,6 +1175,9 @@ class OnlineIdentifier:
         prediction then comes from the models as they were one sample earlier)."""
         if self._todo is not None:
             self.learn_pending()
+        if self.trainer is not None:
+            self.n_arrivals_during_update += self.trainer.state_arrived()
+            self._state_open = True
         ev = self.former.on_state(t, u, v, r, src)
         if ev.transition is not None:
             s_prev, s = ev.transition
@@ -1081,6 +1202,10 @@ class OnlineIdentifier:
 
     def learn_pending(self) -> None:
         """Learn from the transition the last state completed (see :meth:`on_state`)."""
+        if self._state_open:
+            self._state_open = False
+            if self.trainer is not None:
+                self.trainer.state_done()
         todo, self._todo = self._todo, None
         if todo is None:
             return
@@ -1212,7 +1337,8 @@ class OnlineIdentifier:
              'method': self.config.method, 'agent': self.agent_label, 'agent_status': self.agent_status,
              'agent_syncs': self.agent_syncs, 'best_current': self.selector.current or '',
              'best_switches': self.selector.switches, 'rejections': self.rejections(),
-             'agent_stats': dict(self.agent_stats), 'window': self.window_metrics()}
+             'agent_stats': dict(self.agent_stats), 'window': self.window_metrics(),
+             'arrivals_during_update': self.n_arrivals_during_update}
         return d
 
     def models(self) -> Dict[str, Tuple[dict, dict]]:

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from ship_ident.online import (BestSelector, OnlineConfig, OnlineError, OnlineIdentifier, Trainer,
+from ship_ident.online import (BestSelector, OnlineConfig, OnlineError, OnlineIdentifier, StateGate, Trainer,
                                TransitionFormer, WindowMetrics)
 
 DT = 0.1
@@ -346,6 +346,129 @@ def test_trainer_duty_cycle_still_trains():
     for bad in (0.0, 1.5, -1.0):
         with pytest.raises(OnlineError, match='duty'):
             Trainer('rls', mode='thread', duty=bad)
+
+
+def _regular_stream(gate, period, last_arrival, n=4):
+    """Four states handled, the last one arriving at ``last_arrival`` (monotonic s)."""
+    for k in range(n):
+        t = last_arrival - (n - 1 - k) * period
+        gate.arrived(t)
+        gate.done(t + 0.0005)
+
+
+def _later(delay, *calls):
+    import threading
+
+    def run():
+        time.sleep(delay)
+        for c in calls:
+            c()
+    th = threading.Thread(target=run, daemon=True)
+    th.start()
+    return th
+
+
+def test_state_gate_no_stream_or_a_stopped_one_never_holds_the_worker():
+    g = StateGate()
+    waited, available = g.wait_for_slot(0.004)
+    assert waited < 0.005 and available == float('inf')
+    _regular_stream(g, 0.01, time.monotonic() - 1.0)     # a 100 Hz stream that stopped a second ago
+    waited, available = g.wait_for_slot(0.004)
+    assert waited < 0.005 and available == float('inf')
+
+
+def test_state_gate_work_that_fits_goes_at_once():
+    g = StateGate()
+    now = time.monotonic()
+    _regular_stream(g, 0.05, now)                         # 20 Hz, the next state due in 50 ms
+    assert g.shared[StateGate.PERIOD] == pytest.approx(0.05)
+    waited, available = g.wait_for_slot(0.004)
+    assert waited < 0.005
+    assert 0.03 < available <= 0.05                      # minus the safety margin (0.5 ms + 10 % period)
+
+
+def test_state_gate_waits_for_the_next_state_then_lets_the_work_go():
+    """Work that would run into the next state's arrival waits until that state has been handled."""
+    g = StateGate()
+    _regular_stream(g, 0.01, time.monotonic() - 0.005)    # 100 Hz, the next state due in 5 ms
+    th = _later(0.02, g.arrived, g.done)                  # ... it comes late, 20 ms from now
+    waited, available = g.wait_for_slot(0.008)
+    th.join()
+    assert 0.015 < waited < 0.045
+    assert g.shared[StateGate.SEQ] == 5 and available > 0.0
+
+
+def test_state_gate_never_starts_work_while_a_state_is_handled():
+    g = StateGate()
+    g.arrived()                                           # handling started, no rhythm yet
+    th = _later(0.02, g.done)
+    waited, available = g.wait_for_slot(0.001)
+    th.join()
+    assert 0.015 < waited < 0.045
+
+
+def test_trainer_updates_between_the_states_of_a_100_hz_stream():
+    """With the gate (the default) the per-ddpg worker keeps training at 100 Hz input, but its updates
+    fall between the states: few states arrive while it computes. Without the gate it computes ~90 %
+    of the time, so most would."""
+    from ship_ident.maneuvers import simulate
+    tr = simulate('mariner', 'zigzag', 20.0, rate_hz=10.0, duration_s=300)
+    ident = OnlineIdentifier(OnlineConfig(dt=0.1, warmup_samples=150, method='per-ddpg', sync_period_s=0.2))
+    try:
+        t0 = time.monotonic()
+        k = 0
+        n_trained = 0
+        arrivals0 = None
+        while time.monotonic() - t0 < 60.0:
+            wait = t0 + 0.01 * k - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            j = k % len(tr)
+            ident.on_rudder(tr.delta[j])
+            ident.on_state(1.0 + 0.1 * k, tr.u[j], tr.v[j], tr.r[j], defer_learning=True)
+            ident.learn_pending()
+            k += 1
+            if k % 20 == 0:
+                ident.poll_trainer()
+                ident.apply_agent_weights()
+                ups = ident.agent_stats.get('n_updates', 0)
+                if arrivals0 is None and ups > 0:       # training has started: count from here
+                    arrivals0, k0, u0 = ident.n_arrivals_during_update, k, ups
+                elif arrivals0 is not None and k - k0 >= 300:
+                    n_trained = ups - u0
+                    break
+        assert arrivals0 is not None, f'the worker never trained: {ident.agent_stats}'
+        during = ident.n_arrivals_during_update - arrivals0
+        assert n_trained >= 30, ident.agent_stats           # >= 1 update per 10 states (~1 per state measured)
+        assert during <= 0.25 * (k - k0), (during, k - k0)   # measured: 0-2 of 300
+        assert ident.agent_stats.get('paused_s', 0) > 0
+    finally:
+        ident.close()
+
+
+def test_without_the_gate_states_arrive_while_the_worker_computes():
+    """The counter the test above relies on sees the collisions the gate avoids."""
+    from ship_ident.maneuvers import simulate
+    tr = simulate('mariner', 'zigzag', 20.0, rate_hz=10.0, duration_s=300)
+    ident = OnlineIdentifier(OnlineConfig(dt=0.1, warmup_samples=150, method='per-ddpg', sync_period_s=0.2,
+                                          trainer_between_states=False))
+    try:
+        t0 = time.monotonic()
+        k = 0
+        while time.monotonic() - t0 < 60.0 and ident.n_arrivals_during_update < 30:
+            wait = t0 + 0.01 * k - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            j = k % len(tr)
+            ident.on_rudder(tr.delta[j])
+            ident.on_state(1.0 + 0.1 * k, tr.u[j], tr.v[j], tr.r[j])
+            k += 1
+            if k % 20 == 0:
+                ident.poll_trainer()
+        assert ident.n_arrivals_during_update >= 30
+        assert ident.agent_stats.get('paused_s', 0.0) == 0.0
+    finally:
+        ident.close()
 
 
 def test_trainer_bounded_handoff_counts_drops():

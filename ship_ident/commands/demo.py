@@ -199,7 +199,8 @@ def run(args):
                        noise=args.noise, seed=args.seed)
     agent = '' if args.agent == 'none' else args.agent
     cfg = OnlineConfig(dt=0.0, warmup_samples=args.warmup, method='per-ddpg' if agent else 'rls', agent=agent,
-                       diagnostics_window=args.window, seed=args.seed)
+                       diagnostics_window=args.window, seed=args.seed,
+                       trainer_between_states=False)   # nothing waits on the demo's predictions: train flat out
     print(f'ship-ident demo: {args.ship} {args.maneuver} {args.angle:g} deg at {args.rate:g} Hz, '
           f'{args.duration:g} s simulated at {args.speed:g}x real time; identifying online with '
           f'{agent or "(no agent)"} (worker process), rls and persistence; output in {out}', flush=True)

@@ -135,6 +135,10 @@ PARAMETERS = (
                      'training: the worker rests after each burst of updates (1 = train continuously; lower '
                      'leaves CPU to the rest of the computer and lowers this node\'s latency, at the cost of '
                      'fewer updates per second)', range=(0.05, 1.0), read_only=True),
+    params.ParamSpec('trainer_between_states', True, 'the training worker times its updates to fall between '
+                     'states (it learns their rhythm and pauses before one is due), so that the node\'s '
+                     'CPUs are free when a state arrives: lower latency for somewhat fewer updates per second',
+                     read_only=True),
     params.ParamSpec('sync_period_s', 1.0, 'wall seconds between weight syncs from the training worker',
                      range=(0.05, 600.0), read_only=True),
     params.ParamSpec('qos_depth', 100, 'keep-last depth of the (best-effort) input subscriptions',
@@ -217,7 +221,7 @@ class IdentifierNode(Node):
                            diagnostics_window=p['diagnostics_window'], rudder_timeout=p['rudder_timeout'],
                            max_forward_jump=p['max_forward_jump_s'], lr_final_fraction=p['lr_final_fraction'],
                            seed=p['seed'], trainer_mode=p['trainer'], trainer_priority=p['trainer_priority'],
-                           trainer_duty=p['trainer_duty'],
+                           trainer_duty=p['trainer_duty'], trainer_between_states=p['trainer_between_states'],
                            sync_period_s=p['sync_period_s'])
         try:
             self.core = OnlineIdentifier(cfg, agent_initial=agent_initial, rls_initial=rls_initial)
@@ -351,6 +355,9 @@ class IdentifierNode(Node):
         st = d['agent_stats']
         add('updates_per_s', float(st.get('updates_per_s', 0.0)))
         add('updates', st.get('n_updates', 0))
+        add('trainer_update_ms', float(st.get('update_ms', 0.0)))
+        add('trainer_paused_s', float(st.get('paused_s', 0.0)))
+        add('states_during_update', d['arrivals_during_update'])
         add('buffer_fill', st.get('buffer_fill', 0))
         add('buffer_size', st.get('buffer_size', 0))
         mr = st.get('mean_reward')
