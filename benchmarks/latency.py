@@ -18,7 +18,10 @@ at once, nothing else: the floor of what any rclpy node can do here) and the obs
 
 The identifier is measured once its PER-DDPG agent publishes (the agent predicting, the training
 worker updating all along); with ``trainer`` process (the default) and thread, which is what the
-choice of the default rests on. CPU (% of one core) and peak resident memory come from /proc for each
+choice of the default rests on, and with the default process worker once more without its gate
+(``trainer_between_states:=false``: it computes whenever it can, also while a state is handled), which
+is what the gate's default rests on. ``states during update`` is the share of states that arrived
+while the worker was computing an update (the node's ``states_during_update`` counter). CPU (% of one core) and peak resident memory come from /proc for each
 process, the identifier's training worker counted separately. Printed, never asserted.
 """
 from __future__ import annotations
@@ -211,6 +214,12 @@ def run_config(name, node_args, rtf, seconds, tmp, wait_key=None, lead_s=0.0):
         res['updates_per_s'] = float(last.get('updates_per_s') or 0.0)
     except ValueError:
         res['updates_per_s'] = float('nan')
+    first = [d for d in diags if d['_wall'] >= t_from]
+    if first and 'states_during_update' in last and 'states' in last:
+        n = float(last['states']) - float(first[0]['states'])
+        if n > 0:
+            res['during_update_pct'] = 100.0 * (float(last['states_during_update'])
+                                                - float(first[0]['states_during_update'])) / n
     res['resources'] = mon.summary(t_from)
     return res
 
@@ -334,11 +343,13 @@ def main():
     subprocess.run([PY, '-m', 'ship_ident', 'train', '--data', csv, '--method', 'per-ddpg', '--budget-s', '20',
                     '--quiet', '--out', model], check=True, capture_output=True)
     agent_on = (lambda d: d.get('published_method') == 'per-ddpg' and float(d.get('updates_per_s', 0)) > 0)
-    ident = lambda trainer, warm: ['ship_ident.ros.identifier_node', '--ros-args', '-p', f'trainer:={trainer}',
-                                   '-p', f'warmup_samples:={warm}', '-p', 'sync_period_s:=1.0']
+    ident = lambda trainer, warm, *extra: ['ship_ident.ros.identifier_node', '--ros-args', '-p', f'trainer:={trainer}',
+                                           '-p', f'warmup_samples:={warm}', '-p', 'sync_period_s:=1.0', *extra]
     configs = [('identifier process 100 Hz', ident('process', 300), 10.0, agent_on, 10.0)]
     if not args.quick:
         configs += [
+            ('identifier no gate 100 Hz', ident('process', 300, '-p', 'trainer_between_states:=false'), 10.0,
+             agent_on, 10.0),
             ('identifier thread 100 Hz', ident('thread', 300), 10.0, agent_on, 10.0),
             ('identifier process 10 Hz', ident('process', 100), 1.0, agent_on, 15.0),
             ('predictor 100 Hz', ['ship_ident.ros.predictor_node', '--ros-args', '-p', f'model_path:={model}'],
@@ -359,7 +370,8 @@ def main():
           f'{max(1, args.repeat)} run(s) per figure (each ratio is taken within its run); machine load '
           f'{os.getloadavg()[0]:.1f} (2 cores)')
     print(f'{"configuration":<28} {"inside p50":>10} {"p99":>7} | {"DDS node p50":>12} {"p99":>7} | '
-          f'{"relay p50":>9} {"p99":>7} | {"ratio p50":>9} {"p99":>6} | {"preds/states":>12}')
+          f'{"relay p50":>9} {"p99":>7} | {"ratio p50":>9} {"p99":>6} | {"preds/states":>12} | {"upd/s":>5} '
+          f'{"states during update":>20}')
     for r in results:
         if 'error' in r:
             print(f'{r["name"]:<28} {r["error"][:100]}')
@@ -367,7 +379,9 @@ def main():
         f = lambda k: f'{r.get(k, float("nan")):.2f}'
         print(f'{r["name"]:<28} {f("inside_p50_ms"):>10} {f("inside_p99_ms"):>7} | {f("node_p50_ms"):>12} '
               f'{f("node_p99_ms"):>7} | {f("relay_p50_ms"):>9} {f("relay_p99_ms"):>7} | {f("ratio_p50"):>9} '
-              f'{f("ratio_p99"):>6} | {int(r["predictions"]):>5}/{int(r["states"]):<6}')
+              f'{f("ratio_p99"):>6} | {int(r["predictions"]):>5}/{int(r["states"]):<6} | '
+              f'{r.get("updates_per_s", float("nan")):5.0f} '
+              + (f'{r["during_update_pct"]:19.1f}%' if 'during_update_pct' in r else f'{"-":>20}'))
     print(f'\nCPU (% of one core) and peak RSS (MB) during the measurement')
     for r in results:
         if 'resources' in r:
