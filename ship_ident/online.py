@@ -10,7 +10,8 @@ Pieces, each usable and tested on its own:
 * :class:`BestSelector` — picks the predictor with the lower window RMSE, with hysteresis.
 * :class:`Trainer` — runs the learning agent's ``observe``/``update`` off the subscription path, in a
   separate process (default) or a thread, with a bounded hand-off of transitions and a periodic
-  weight sync back to a predict-side copy.
+  weight sync back to a predict-side copy; :class:`StateGate` lets it time its updates to fall
+  between the node's states.
 * :class:`OnlineIdentifier` — ties them together: ``on_rudder``, ``on_state`` → a prediction to
   publish, ``diagnostics()``, ``models()`` for saving.
 
@@ -662,8 +663,9 @@ def _trainer_loop(cmd_q, out_q, method_name: str, seed: int, hyperparameters: di
     when none arrived for ``idle_pause_s``), otherwise it spends that many updates per transition.
     ``duty`` < 1 rests after each burst of updates so that training takes at most that fraction of
     the wall time (of one core). ``gate_shared`` is a :class:`StateGate`'s memory: the loop marks
-    there when it computes, and with ``between_states`` each burst is started only when it fits before the node's next state is due, or right after a state was handled,
-    and holds as many updates as fit (at least one).
+    there when it computes, and with ``between_states`` each burst is started only when it fits
+    before the node's next state is due, or right after a state was handled, and holds as many
+    updates as fit (at least one).
     """
     try:
         if in_process:

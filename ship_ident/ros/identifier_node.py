@@ -33,6 +33,8 @@ models now) and ``~/reset`` (forget everything learned and start over).
 Training runs in a worker (``trainer``: a spawned process by default, see benchmarks/latency.py for
 the measurement behind that choice); transitions are handed to it through a bounded queue and its
 weights come back every ``sync_period_s``; the predict-side copy is rebuilt right after a publication.
+With ``trainer_between_states`` (default) the worker times its updates to fall between states
+(:class:`ship_ident.online.StateGate`), so that it is not computing when a state arrives.
 
 Saving: with ``model_path`` set, the agent's model directory is written there (the format of
 :mod:`ship_ident.model_io`, atomically) and the RLS model beside it in ``<model_path>-rls``, every
