@@ -19,10 +19,11 @@ at once, nothing else: the floor of what any rclpy node can do here) and the obs
 The identifier is measured once its PER-DDPG agent publishes (the agent predicting, the training
 worker updating all along); with ``trainer`` process (the default) and thread, which is what the
 choice of the default rests on, and with the default process worker once more without its gate
-(``trainer_between_states:=false``: it computes whenever it can, also while a state is handled), which
-is what the gate's default rests on. ``states during update`` is the share of states that arrived
-while the worker was computing an update (the node's ``states_during_update`` counter). CPU (% of one core) and peak resident memory come from /proc for each
-process, the identifier's training worker counted separately. Printed, never asserted.
+(``trainer_between_states:=false``: it computes whenever it can, also while a state is handled),
+which is what the gate's default rests on. ``states during update`` is the share of states that
+arrived while the worker was computing an update (the node's ``states_during_update`` counter).
+CPU (% of one core) and peak resident memory come from /proc for each process, the identifier's
+training worker counted separately. Printed, never asserted.
 """
 from __future__ import annotations
 
