@@ -577,8 +577,9 @@ class StateGate:
     ``time.monotonic()`` s, a system-wide clock), ``period`` (the median interval of the last
     arrivals, wall time; 0 = no regular stream), ``handle`` (how long handling a state takes, s) and
     ``computing`` (1 while the worker runs an update; read by the node's diagnostics). The node calls
-    :meth:`arrived` when a state comes in and :meth:`done` once its prediction is published; the
-    worker calls :meth:`wait_for_slot` before each burst of updates.
+    :meth:`arrived` when a state comes in and :meth:`done` once its prediction is published (a
+    ``done`` without an ``arrived`` before it does nothing); the worker calls :meth:`wait_for_slot`
+    before each burst of updates.
 
     Why: on the 2-core test machine a worker computing while the node handled a state made the
     node's ``publish()`` take 0.7-1 ms of wall time for 0.08 ms of its CPU time, even with the worker
@@ -595,7 +596,7 @@ class StateGate:
             shared = mp.RawArray('d', 6)
         self.shared = shared
         self._arrivals = deque(maxlen=keep + 1)
-        self._since = 0.0
+        self._since = 0.0             # arrival of the state being handled (0 = none)
 
     # -- the node's side (its executor thread) ---------------------------------------------------
     def arrived(self, now: Optional[float] = None) -> None:
@@ -608,6 +609,8 @@ class StateGate:
         self.shared[self.BUSY] = now
 
     def done(self, now: Optional[float] = None) -> None:
+        if not self._since:
+            return
         now = time.monotonic() if now is None else now
         sh, a = self.shared, self._arrivals
         if len(a) >= 3:
@@ -616,8 +619,8 @@ class StateGate:
             sh[self.DUE] = a[-1] + per
         else:
             sh[self.PERIOD] = 0.0
-        if self._since:
-            sh[self.HANDLE] += 0.1 * (min(now - self._since, 0.05) - sh[self.HANDLE])
+        sh[self.HANDLE] += 0.1 * (min(now - self._since, 0.05) - sh[self.HANDLE])
+        self._since = 0.0
         sh[self.SEQ] += 1.0
         sh[self.BUSY] = 0.0
 
@@ -1139,7 +1142,6 @@ class OnlineIdentifier:
         self.agent_syncs = 0
         self._agent_weights = None
         self._todo = None
-        self._state_open = False      # the trainer was told a state arrived and not yet that it is done
         self.n_arrivals_during_update = 0     # states that came while the worker was computing an update
         if self.resumed:
             for m in (self.agent, self.rls):
@@ -1179,7 +1181,6 @@ class OnlineIdentifier:
             self.learn_pending()
         if self.trainer is not None:
             self.n_arrivals_during_update += self.trainer.state_arrived()
-            self._state_open = True
         ev = self.former.on_state(t, u, v, r, src)
         if ev.transition is not None:
             s_prev, s = ev.transition
@@ -1204,10 +1205,8 @@ class OnlineIdentifier:
 
     def learn_pending(self) -> None:
         """Learn from the transition the last state completed (see :meth:`on_state`)."""
-        if self._state_open:
-            self._state_open = False
-            if self.trainer is not None:
-                self.trainer.state_done()
+        if self.trainer is not None:
+            self.trainer.state_done()         # once per state: the gate ignores a second call
         todo, self._todo = self._todo, None
         if todo is None:
             return

@@ -407,36 +407,44 @@ def test_state_gate_never_starts_work_while_a_state_is_handled():
     assert 0.015 < waited < 0.045
 
 
+def _states_at_100hz(ident, limit_s=60.0):
+    """Feed ``ident`` a simulated zigzag at 100 states per wall second, as the node would (the learning
+    after the "publication"), polling the worker every 20 states; yields the number of states fed after
+    each poll, for at most ``limit_s``."""
+    from ship_ident.maneuvers import simulate
+    tr = simulate('mariner', 'zigzag', 20.0, rate_hz=10.0, duration_s=300)
+    t0 = time.monotonic()
+    k = 0
+    while time.monotonic() - t0 < limit_s:
+        wait = t0 + 0.01 * k - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        j = k % len(tr)
+        ident.on_rudder(tr.delta[j])
+        ident.on_state(1.0 + 0.1 * k, tr.u[j], tr.v[j], tr.r[j], defer_learning=True)
+        ident.learn_pending()
+        k += 1
+        if k % 20 == 0:
+            ident.poll_trainer()
+            ident.apply_agent_weights()
+            yield k
+
+
 def test_trainer_updates_between_the_states_of_a_100_hz_stream():
     """With the gate (the default) the per-ddpg worker keeps training at 100 Hz input, but its updates
     fall between the states: few states arrive while it computes. Without the gate it computes ~90 %
     of the time, so most would."""
-    from ship_ident.maneuvers import simulate
-    tr = simulate('mariner', 'zigzag', 20.0, rate_hz=10.0, duration_s=300)
     ident = OnlineIdentifier(OnlineConfig(dt=0.1, warmup_samples=150, method='per-ddpg', sync_period_s=0.2))
     try:
-        t0 = time.monotonic()
-        k = 0
         n_trained = 0
         arrivals0 = None
-        while time.monotonic() - t0 < 60.0:
-            wait = t0 + 0.01 * k - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            j = k % len(tr)
-            ident.on_rudder(tr.delta[j])
-            ident.on_state(1.0 + 0.1 * k, tr.u[j], tr.v[j], tr.r[j], defer_learning=True)
-            ident.learn_pending()
-            k += 1
-            if k % 20 == 0:
-                ident.poll_trainer()
-                ident.apply_agent_weights()
-                ups = ident.agent_stats.get('n_updates', 0)
-                if arrivals0 is None and ups > 0:       # training has started: count from here
-                    arrivals0, k0, u0 = ident.n_arrivals_during_update, k, ups
-                elif arrivals0 is not None and k - k0 >= 300:
-                    n_trained = ups - u0
-                    break
+        for k in _states_at_100hz(ident):
+            ups = ident.agent_stats.get('n_updates', 0)
+            if arrivals0 is None and ups > 0:       # training has started: count from here
+                arrivals0, k0, u0 = ident.n_arrivals_during_update, k, ups
+            elif arrivals0 is not None and k - k0 >= 300:
+                n_trained = ups - u0
+                break
         assert arrivals0 is not None, f'the worker never trained: {ident.agent_stats}'
         during = ident.n_arrivals_during_update - arrivals0
         assert n_trained >= 30, ident.agent_stats           # >= 1 update per 10 states (~1 per state measured)
@@ -448,23 +456,12 @@ def test_trainer_updates_between_the_states_of_a_100_hz_stream():
 
 def test_without_the_gate_states_arrive_while_the_worker_computes():
     """The counter the test above relies on sees the collisions the gate avoids."""
-    from ship_ident.maneuvers import simulate
-    tr = simulate('mariner', 'zigzag', 20.0, rate_hz=10.0, duration_s=300)
     ident = OnlineIdentifier(OnlineConfig(dt=0.1, warmup_samples=150, method='per-ddpg', sync_period_s=0.2,
                                           trainer_between_states=False))
     try:
-        t0 = time.monotonic()
-        k = 0
-        while time.monotonic() - t0 < 60.0 and ident.n_arrivals_during_update < 30:
-            wait = t0 + 0.01 * k - time.monotonic()
-            if wait > 0:
-                time.sleep(wait)
-            j = k % len(tr)
-            ident.on_rudder(tr.delta[j])
-            ident.on_state(1.0 + 0.1 * k, tr.u[j], tr.v[j], tr.r[j])
-            k += 1
-            if k % 20 == 0:
-                ident.poll_trainer()
+        for _ in _states_at_100hz(ident):
+            if ident.n_arrivals_during_update >= 30:
+                break
         assert ident.n_arrivals_during_update >= 30
         assert ident.agent_stats.get('paused_s', 0.0) == 0.0
     finally:

@@ -238,16 +238,13 @@ class IdentifierNode(Node):
         self.pub_pred = self.create_publisher(TwistStamped, 'ship/prediction', qos_out)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(TwistStamped, 'ship/state', self._on_state, qos_in)
-        polled = runtime.PolledGroup()      # taken by runtime.take_polled, never woken for by the executor
-        self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in,
-                                                   callback_group=polled)
-        self.sub_odom = self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in,
-                                                 callback_group=polled)
+        # polled: taken at each state (and by a 10 Hz timer), never woken for by the executor
+        self.sub_rudder, self.sub_odom = runtime.create_polled_subscriptions(
+            self, qos_in, (Float64, 'ship/rudder', self._on_rudder), (Odometry, 'ship/odom', self._on_odom))
         self.create_service(Trigger, '~/save', self._srv_save)
         self.create_service(Trigger, '~/reset', self._srv_reset)
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p['diagnostics_period_s'], self._publish_diagnostics, clock=self._steady)
-        self.create_timer(0.1, self._take_inputs, clock=self._steady)
         if self.model_path:
             self.create_timer(p['save_period_s'], self._periodic_save, clock=self._steady)
 
@@ -274,11 +271,6 @@ class IdentifierNode(Node):
     # -- inputs ------------------------------------------------------------------------------
     def _on_rudder(self, msg: Float64, info):
         self.core.on_rudder(cv.rudder_from_ros(msg.data), info.get('source_timestamp') or None)
-
-    def _take_inputs(self):
-        """The 10 Hz timer: take the rudder and odometry messages waiting (their subscriptions are
-        polled, never dispatched by the executor), so that they are counted while no state comes."""
-        runtime.take_polled(self, (self.sub_rudder, self._on_rudder), (self.sub_odom, self._on_odom))
 
     def _on_odom(self, msg: Odometry, info=None):
         self.n_odom += 1

@@ -487,7 +487,6 @@ def main(args=None):
 
     # before rclpy.init, which (asked to install no handlers of its own) leaves these alone
     stop, previous = runtime.install_stop_handlers(also=end_building)
-    ship_ident_ros.quiet_swallowed_stops()       # a _Stop raised where Python cannot: no traceback
     if not runtime.init_or_report(NODE_NAME, args, previous):
         return 2
     rc = 0

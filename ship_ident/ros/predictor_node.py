@@ -152,11 +152,9 @@ class PredictorNode(Node):
         self.pub_path = self.create_publisher(Path, 'ship/predicted_path', 10)
         self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.create_subscription(TwistStamped, 'ship/state', self._on_state, qos_in)
-        polled = runtime.PolledGroup()      # taken by runtime.take_polled, never woken for by the executor
-        self.sub_rudder = self.create_subscription(Float64, 'ship/rudder', self._on_rudder, qos_in,
-                                                   callback_group=polled)
-        self.sub_odom = self.create_subscription(Odometry, 'ship/odom', self._on_odom, qos_in,
-                                                 callback_group=polled)
+        # polled: taken at each state (and by a 10 Hz timer), never woken for by the executor
+        self.sub_rudder, self.sub_odom = runtime.create_polled_subscriptions(
+            self, qos_in, (Float64, 'ship/rudder', self._on_rudder), (Odometry, 'ship/odom', self._on_odom))
         self._odom = deque(maxlen=64)          # (stamp s, x N, y E, psi, frame_id)
         self._latency = deque(maxlen=_LATENCY_KEEP)
         self.n_published = 0
@@ -166,7 +164,6 @@ class PredictorNode(Node):
         self.n_callback_errors = 0
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(p['diagnostics_period_s'], self._publish_diagnostics, clock=self._steady)
-        self.create_timer(0.1, self._take_inputs, clock=self._steady)
         self.get_logger().info(f'serving {self.meta.get("method")} from {self.model_path} (dt {self.dt:g} s'
                                + (f', horizon {p["horizon"]}' if p['horizon'] else '') + ')')
 
@@ -195,11 +192,6 @@ class PredictorNode(Node):
             self.counts['odom_nonfinite'] += 1
             return
         self._odom.append((cv.stamp_to_sec(st), x, y, psi, msg.header.frame_id or 'odom'))
-
-    def _take_inputs(self):
-        """The 10 Hz timer: take the rudder and odometry messages waiting (their subscriptions are
-        polled, never dispatched by the executor), so that they are counted while no state comes."""
-        runtime.take_polled(self, (self.sub_rudder, self._on_rudder), (self.sub_odom, self._on_odom))
 
     def _model_input(self, t: float, s: np.ndarray) -> np.ndarray:
         if self.context_length == 1:

@@ -13,6 +13,7 @@ import sys
 
 import rclpy
 from rclpy.callback_groups import CallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
 
@@ -64,6 +65,19 @@ def take_polled(node, *subscriptions) -> None:
             count_and_log(node, exc)
 
 
+def create_polled_subscriptions(node, qos, *specs, period_s: float = 0.1):
+    """Subscriptions in one :class:`PolledGroup`, each ``(msg_type, topic, callback)``, for inputs that
+    only matter when a state comes (the node takes them itself, :func:`take_polled`, when it does),
+    and a steady timer that takes them every ``period_s`` so that they are counted while no state
+    comes. Returns the subscriptions, in the order given."""
+    group = PolledGroup()
+    subs = [node.create_subscription(msg_type, topic, callback, qos, callback_group=group)
+            for msg_type, topic, callback in specs]
+    pairs = [(sub, cb) for sub, (_, _, cb) in zip(subs, specs)]
+    node.create_timer(period_s, lambda: take_polled(node, *pairs), clock=Clock(clock_type=ClockType.STEADY_TIME))
+    return subs
+
+
 def model_dir_check(text):
     """Parameter check of a model directory path: None when acceptable, else the reason."""
     if '\x00' in text:
@@ -78,7 +92,9 @@ def install_stop_handlers(also=None):
     """Make SIGINT/SIGTERM append to the returned ``stop`` list (and record the signal for
     :func:`ship_ident.ros.stop_signal_received`), then call ``also(signum)`` if given (which may raise
     a :class:`ship_ident.ros.StopSignal`). A stop recorded before, e.g. one Python swallowed during the
-    imports, is in ``stop`` already. Returns (stop, previous handlers for :func:`restore_handlers`)."""
+    imports, is in ``stop`` already; one that Python swallows later is dropped without its traceback
+    (:func:`ship_ident.ros.quiet_swallowed_stops`). Returns (stop, previous handlers for
+    :func:`restore_handlers`)."""
     stop = [signal.SIGINT] if ship_ident_ros.stop_signal_received() else []
 
     def on_signal(signum, frame):
@@ -88,6 +104,7 @@ def install_stop_handlers(also=None):
             also(signum)
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    ship_ident_ros.quiet_swallowed_stops()
     return stop, previous
 
 

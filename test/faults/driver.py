@@ -214,6 +214,16 @@ class Driver(Node):
 # =============================================================================================
 # the plan
 # =============================================================================================
+def _spread(values) -> dict:
+    """p50, p99, max and count of ``values`` (in their order of arrival), and the p50 of their first
+    and of their last third (a backlog building up shows as a last third above the first)."""
+    a = np.asarray(values, dtype=float)
+    third = max(1, a.size // 3)
+    return {'p50': float(np.percentile(a, 50)), 'p99': float(np.percentile(a, 99)), 'max': float(a.max()),
+            'n': int(a.size), 'p50_first_third': float(np.percentile(a[:third], 50)),
+            'p50_last_third': float(np.percentile(a[-third:], 50))}
+
+
 class Runner:
     def __init__(self, node: Driver, plan: dict):
         from ship_ident.maneuvers import ManeuverRun
@@ -588,18 +598,9 @@ class Runner:
                 e = np.sqrt(np.mean(np.square(b['err'][5:]), axis=0))
                 pe = np.sqrt(np.mean(np.square(b['pers'][5:]), axis=0))
                 r['skill_settled'] = float(1.0 - np.mean(e / np.where(pe > 0, pe, np.nan)))
-            if b['lag_ms']:
-                a = np.asarray(b['lag_ms'])
-                r['lag_ms'] = {'p50': float(np.percentile(a, 50)), 'p99': float(np.percentile(a, 99)),
-                               'max': float(a.max()), 'n': int(a.size),
-                               'p50_first_third': float(np.percentile(a[:max(1, a.size // 3)], 50)),
-                               'p50_last_third': float(np.percentile(a[-max(1, a.size // 3):], 50))}
-            if b['behind']:
-                a = np.asarray(b['behind'])
-                third = max(1, a.size // 3)
-                r['behind'] = {'p50': float(np.percentile(a, 50)), 'max': int(a.max()), 'n': int(a.size),
-                               'p50_first_third': float(np.percentile(a[:third], 50)),
-                               'p50_last_third': float(np.percentile(a[-third:], 50))}
+            for key in ('lag_ms', 'behind'):
+                if b[key]:
+                    r[key] = _spread(b[key])
             out[ph] = r
         return out
 
