@@ -38,6 +38,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 import numpy as np
@@ -226,7 +227,7 @@ def accuracy(seeds, quick, after_s):
 
 
 BARE_NODE = """
-import sys, rclpy
+import sys, rclpy, rclpy.executors
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from geometry_msgs.msg import TwistStamped
@@ -247,19 +248,29 @@ def imu(m):
 n.create_subscription(Imu, '/imu/data', imu, qi)
 n.create_subscription(NavSatFix, '/gps/fix', lambda m: None, qi)
 n.create_subscription(Float64, '/rudder', lambda m: None, qi)
+ex = rclpy.executors.SingleThreadedExecutor()
+if 'events' in sys.argv:
+    from rclpy.experimental import EventsExecutor
+    ex = EventsExecutor()
+ex.add_node(n)
 try:
-    rclpy.spin(n)
+    while rclpy.ok():
+        ex.spin_once(timeout_sec=0.1)
 except BaseException:
     pass
 """
 
 
-def _feed_once(bag, seconds, bare=False):
+def _feed_once(bag, seconds, bare=False, executor='events', live=True):
     """
     One node run fed at real time; (latencies ms, node p99 ms from /diagnostics, CPU %).
 
     ``bare``: instead of the estimator, a node that subscribes to the same topics and publishes a
     state and a rudder every 5th IMU message, doing nothing else (the cost of rclpy alone).
+    ``executor``: the node's (and the bare node's) executor, 'events' or 'single'. ``live``: the
+    messages are stamped with this machine's clock as they are sent, as live drivers stamp them,
+    and the node runs on its own clock; else (a bag replay) they keep the log's stamps, /clock is
+    published before each and the node runs with ``use_sim_time``.
     """
     import rclpy
     from rclpy.node import Node
@@ -282,14 +293,16 @@ def _feed_once(bag, seconds, bare=False):
         'import sys; from ship_ident.ros.estimator_node import main; ' 'sys.exit(main())',
         '--ros-args',
         '-p',
-        'use_sim_time:=true',
+        f'use_sim_time:={"false" if live else "true"}',
         '-p',
         'log_period_s:=0.0',
         '-p',
         'diagnostics_period_s:=0.5',
+        '-p',
+        f'executor:={executor}',
     ]
     if bare:
-        node_cmd = [sys.executable, '-c', BARE_NODE]
+        node_cmd = [sys.executable, '-c', BARE_NODE, executor]
     proc = subprocess.Popen(
         node_cmd,
         env=ros_env(),
@@ -331,22 +344,41 @@ def _feed_once(bag, seconds, bare=False):
             parts = f.read().rsplit(')', 1)[1].split()
         return (int(parts[11]) + int(parts[12])) / os.sysconf('SC_CLK_TCK')
 
+    # the states are taken by an executor in a thread of its own while this thread sleeps to each
+    # message's due time: the feeder costs the machine little (a busy feeder loop on 2 cores
+    # delays the node under test, as C++ sensor drivers would not)
+    from rclpy.experimental import EventsExecutor
+
+    ex = EventsExecutor(context=node.context)
+    ex.add_node(node)
+    running = [True]
+
+    def take():
+        while running[0]:
+            ex.spin_once(timeout_sec=0.05)
+
+    taker = threading.Thread(target=take, daemon=True)
+    taker.start()
     sent = []
     c0, w0 = cpu(), time.perf_counter()
     for topic, msg, ns in converted:
         due = w0 + (ns - t_first) / NS
-        while True:
-            now = time.perf_counter()
-            if now >= due:
-                break
-            rclpy.spin_once(node, timeout_sec=min(0.002, due - now))
-        clock.publish(ClockMsg(clock=Time(sec=ns // NS, nanosec=ns % NS)))
+        wait = due - time.perf_counter()
+        if wait > 0:
+            time.sleep(wait)
+        if live:
+            if hasattr(msg, 'header'):
+                wall = time.time_ns()
+                msg.header.stamp.sec, msg.header.stamp.nanosec = wall // NS, wall % NS
+        else:
+            clock.publish(ClockMsg(clock=Time(sec=ns // NS, nanosec=ns % NS)))
         pubs[topic].publish(msg)
         sent.append(time.perf_counter())
     c1, w1 = cpu(), time.perf_counter()
-    end = time.monotonic() + 2.0
-    while time.monotonic() < end:
-        rclpy.spin_once(node, timeout_sec=0.05)
+    time.sleep(2.0)
+    running[0] = False
+    taker.join()
+    ex.shutdown(timeout_sec=1.0)
     proc.send_signal(2)
     try:
         err = proc.communicate(timeout=20)[1]
@@ -356,54 +388,71 @@ def _feed_once(bag, seconds, bare=False):
     node.destroy_node()
     if not arrivals:
         print(err[-3000:], diag)
-        return np.array([np.nan]), float('nan'), float('nan'), 0
+        return np.array([np.nan]), (float('nan'),) * 2, float('nan'), 0
     sent = np.array(sent)
     lat = []
     for a in arrivals:
         i = int(np.searchsorted(sent, a)) - 1
         if i >= 0:
             lat.append((a - sent[i]) * 1e3)
-    node_p99 = float(diag.get('latency_ms_p99', 'nan'))
+    node_p99 = (float(diag.get('latency_ms_p50', 'nan')), float(diag.get('latency_ms_p99', 'nan')))
     return np.array(lat), node_p99, 100.0 * (c1 - c0) / (w1 - w0), len(arrivals)
 
 
-def latency_cpu(repeat, seconds):
+def latency_cpu(repeat, seconds, executors, live):
     os.environ.update(ros_env())  # this process and the node on the same private domain
     import rclpy
 
     rclpy.init()
     bag = os.path.join(BAGS, 'usv_zigzag10_test')
+    how = (
+        'stamped with the wall clock as sent (live drivers)'
+        if live
+        else 'with their log stamps and /clock (a bag replay, use_sim_time)'
+    )
     print(
         f'== Estimator node fed {os.path.basename(bag)} at real time ({seconds:g} s of it: 50 Hz '
-        'IMU, '
-        f'5 Hz GPS, 10 Hz rudder in, 10 Hz out), {repeat} run(s)\n'
+        f'IMU, 5 Hz GPS, 10 Hz rudder in, 10 Hz out), {how}; {repeat} run(s) per executor, '
+        'alternating\n'
     )
-    p50s, p99s, nodes, cpus, bares = [], [], [], [], []
+    res = {
+        e: {'p50': [], 'p99': [], 'node': [], 'node50': [], 'cpu': [], 'bare': []}
+        for e in executors
+    }
     for k in range(repeat):
-        blat, _, bcpu, bn = _feed_once(bag, seconds, bare=True)
-        bares.append((float(np.percentile(blat, 99)), bcpu))
+        for ex in executors:
+            r = res[ex]
+            blat, _, bcpu, bn = _feed_once(bag, seconds, bare=True, executor=ex, live=live)
+            r['bare'].append((float(np.percentile(blat, 99)), bcpu))
+            print(
+                f'  run {k + 1}, {ex}: bare rclpy node (the same topics, no work): {bn} states, '
+                f'p99 {r["bare"][-1][0]:.2f} ms, CPU {bcpu:.1f} % of a core'
+            )
+            lat, node_p99, cpu, n = _feed_once(bag, seconds, executor=ex, live=live)
+            r['p50'].append(float(np.percentile(lat, 50)))
+            r['p99'].append(float(np.percentile(lat, 99)))
+            r['node'].append(node_p99[1])
+            r['node50'].append(node_p99[0])
+            r['cpu'].append(cpu)
+            print(
+                f'  run {k + 1}, {ex}: estimator {n} states; last sensor message -> state here '
+                'p50 '
+                f'{r["p50"][-1]:.2f} ms, p99 {r["p99"][-1]:.2f} ms, max {lat.max():.2f} ms; in '
+                f'the node (callback -> publish) p50 {node_p99[0]:.2f}, p99 {node_p99[1]:.2f} ms; '
+                f'CPU {cpu:.1f} % of a core'
+            )
+    print()
+    for ex in executors:
+        r, med = res[ex], statistics.median
         print(
-            f'  run {k + 1}: bare rclpy node (the same topics, no work): {bn} states, p99 '
-            f'{bares[-1][0]:.2f} ms, CPU {bcpu:.1f} % of a core'
+            f'  {ex:6s} median of {repeat}: p50 {med(r["p50"]):.2f} ms, p99 '
+            f'{med(r["p99"]):.2f} ms '
+            f'(target <= 5), in-node p50 {med(r["node50"]):.2f}, p99 {med(r["node"]):.2f} ms, '
+            f'CPU {med(r["cpu"]):.1f} % '
+            f'(target < 10 %); the bare node: p99 {med(b[0] for b in r["bare"]):.2f} ms, CPU '
+            f'{med(b[1] for b in r["bare"]):.1f} %'
         )
-        lat, node_p99, cpu, n = _feed_once(bag, seconds)
-        p50s.append(float(np.percentile(lat, 50)))
-        p99s.append(float(np.percentile(lat, 99)))
-        nodes.append(node_p99)
-        cpus.append(cpu)
-        print(
-            f'  run {k + 1}: {n} states; last sensor message -> state here p50 {p50s[-1]:.2f} ms, '
-            f'p99 {p99s[-1]:.2f} ms, max {lat.max():.2f} ms; in the node (callback -> publish) '
-            'p99 '
-            f'{node_p99:.2f} ms; CPU {cpu:.1f} % of a core'
-        )
-    print(
-        f'\n  median of {repeat}: p99 {statistics.median(p99s):.2f} ms (target <= 5), in-node p99 '
-        f'{statistics.median(nodes):.2f} ms, CPU {statistics.median(cpus):.1f} % (target < 10 %); '
-        'the bare '
-        f'node: p99 {statistics.median(b[0] for b in bares):.2f} ms, CPU '
-        f'{statistics.median(b[1] for b in bares):.1f} %\n'
-    )
+    print()
     rclpy.try_shutdown()
 
 
@@ -420,13 +469,30 @@ def main():
     )
     ap.add_argument('--repeat', type=int, default=3)
     ap.add_argument('--seconds', type=float, default=38.0, help='bag seconds fed per latency run')
+    ap.add_argument(
+        '--executor',
+        nargs='+',
+        default=['events', 'single'],
+        choices=['events', 'single'],
+        help="the node's executor(s), run alternately (default: both)",
+    )
+    ap.add_argument(
+        '--replay',
+        action='store_true',
+        help='feed as a bag replay (log stamps, /clock, use_sim_time) instead of live stamps',
+    )
     ap.add_argument('--skip-accuracy', action='store_true')
     ap.add_argument('--skip-latency', action='store_true')
     args = ap.parse_args()
     if not args.skip_accuracy:
         accuracy(args.seeds, args.quick, args.after_s)
     if not args.skip_latency:
-        latency_cpu(1 if args.quick else args.repeat, 20.0 if args.quick else args.seconds)
+        latency_cpu(
+            1 if args.quick else args.repeat,
+            20.0 if args.quick else args.seconds,
+            args.executor,
+            not args.replay,
+        )
 
 
 if __name__ == '__main__':

@@ -113,6 +113,43 @@ def _noise_chol(cov: np.ndarray) -> np.ndarray:
     return V * np.sqrt(np.maximum(w, 0.0))[..., None, :]
 
 
+class _Draws:
+    """
+    One sampled step of ``J`` runs, shared by the free run, the horizons and the path band.
+
+    With an ensemble of K > 1 run j follows member j // (J / K) and draws the members' noise
+    covariance; otherwise each run draws the method's whole predictive covariance. Both are
+    calibrated (``var_scale``) and, over several steps, widened by the method's ``rollout_scale``
+    (per-DOF std factors fitted on held-out free runs, :func:`fit_rollout_scale`; 1 without one).
+    ``J`` is rounded down to a multiple of K (at least K).
+    """
+
+    def __init__(self, method, n_samples: int, rng, rollout_scale=None):
+        self.method, self.rng = method, rng
+        self.ens = method if isinstance(method, Ensemble) and method.k > 1 else None
+        J = int(n_samples)
+        if self.ens is not None:
+            J = max(self.ens.k, J - J % self.ens.k)
+        self.J = J
+        c = getattr(method, 'rollout_scale', None) if rollout_scale is None else rollout_scale
+        self.c = np.ones(3) if c is None else np.asarray(c, dtype=float)
+        self.noise_L = None
+        if self.ens is not None:
+            vs = getattr(method, 'var_scale', None)
+            d = (np.sqrt(vs) if vs is not None else np.ones(3)) * self.c
+            self.noise_L = _noise_chol(self.ens.noise_cov * np.outer(d, d))
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Sample the next [u, v, r] (N, 3) of inputs ``x`` (N, 4); N a multiple of J."""
+        n = x.shape[0]
+        if self.ens is not None:
+            mean = self.ens.own_member_predictions(x.reshape(self.ens.k, -1, 4)).reshape(n, 3)
+            return mean + self.rng.standard_normal((n, 3)) @ self.noise_L.T
+        mean, cov = self.method.predict_dist(x)
+        z = np.einsum('jab,jb->ja', _noise_chol(cov), self.rng.standard_normal((n, 3)))
+        return mean + z * self.c
+
+
 def sample_free_run(
     method,
     traj: Trajectory,
@@ -120,12 +157,14 @@ def sample_free_run(
     n_samples: int = 50,
     seed: int = 0,
     divergence_factor: float = 100.0,
+    rollout_scale=None,
 ) -> dict:
     """
     Sample ``n_samples`` free runs (see the module docstring).
 
     Returns arrays (n_samples, steps) of ``u, v, r, psi, x, y`` and the index range. Memoryless
-    methods only (``context_length`` 1).
+    methods only (``context_length`` 1). ``rollout_scale``: per-DOF std factors of the noise
+    draws instead of the method's own (see :class:`_Draws`).
     """
     if int(getattr(method, 'context_length', 1) or 1) != 1:
         raise ValueError('sampled free runs need a memoryless method (context_length 1)')
@@ -133,30 +172,17 @@ def sample_free_run(
     i0 = _start_index(n, from_fraction)
     st = traj.states()
     steps = n - i0
-    rng = np.random.default_rng(seed)
-    ens = method if isinstance(method, Ensemble) and method.k > 1 else None
-    J = int(n_samples)
-    if ens is not None:
-        J = max(ens.k, J - J % ens.k)  # the same number of runs per member
+    draw = _Draws(method, n_samples, np.random.default_rng(seed), rollout_scale)
+    J = draw.J
     S = np.zeros((J, steps, 3))
     S[:, 0] = st[i0, :3]
     limit = divergence_factor * np.asarray(method.scaler.scale[:3], dtype=float)
-    vs = getattr(method, 'var_scale', None)
-    d_scale = np.sqrt(vs) if vs is not None else np.ones(3)
-    noise_L = _noise_chol(ens.noise_cov * np.outer(d_scale, d_scale)) if ens is not None else None
     alive = np.ones(J, dtype=bool)
     x = np.empty((J, 4))
     for k in range(steps - 1):
         x[:, :3] = S[:, k]
         x[:, 3] = st[i0 + k, 3]
-        if ens is not None:
-            # run j follows member j // (J / K): member k predicts its own block of runs
-            mean = ens.own_member_predictions(x.reshape(ens.k, -1, 4)).reshape(J, 3)
-            y = mean + rng.standard_normal((J, 3)) @ noise_L.T
-        else:
-            mean, cov = method.predict_dist(x)
-            L = _noise_chol(cov)  # (J, 3, 3)
-            y = mean + np.einsum('jab,jb->ja', L, rng.standard_normal((J, 3)))
+        y = draw(x)
         bad = ~np.all(np.isfinite(y), axis=1) | np.any(np.abs(y) > limit, axis=1)
         alive &= ~bad
         y[bad] = S[bad, k]  # a diverged run is held and reported, never fed NaN
@@ -196,18 +222,12 @@ def sampled_path(
     held) and NED pose ``pose0`` (x, y, psi), sampled as :func:`sample_free_run`; positions by
     Eq. 2. Returns ``mean`` (H, 2) and ``cov`` (H, 2, 2) of the NED position at steps 1..H.
     """
-    rng = np.random.default_rng(seed)
-    J = int(n_samples)
-    ens = method if isinstance(method, Ensemble) and method.k > 1 else None
-    if ens is not None:
-        J = max(ens.k, J - J % ens.k)
+    draw = _Draws(method, n_samples, np.random.default_rng(seed))
+    J = draw.J
     s = np.tile(np.asarray(s0, dtype=float), (J, 1))
     x = np.full(J, float(pose0[0]))
     y = np.full(J, float(pose0[1]))
     psi = np.full(J, float(pose0[2]))
-    vs = getattr(method, 'var_scale', None)
-    d_scale = np.sqrt(vs) if vs is not None else np.ones(3)
-    noise_L = _noise_chol(ens.noise_cov * np.outer(d_scale, d_scale)) if ens is not None else None
     P = np.empty((horizon, J, 2))
     for k in range(horizon):
         u, v, r = s[:, 0], s[:, 1], s[:, 2]
@@ -216,13 +236,7 @@ def sampled_path(
         y = y + (u * sn + v * c) * dt
         psi = psi + r * dt
         P[k, :, 0], P[k, :, 1] = x, y
-        if ens is not None:
-            mean = ens.own_member_predictions(s.reshape(ens.k, -1, 4)).reshape(J, 3)
-            nxt = mean + rng.standard_normal((J, 3)) @ noise_L.T
-        else:
-            mean, cov = method.predict_dist(s)
-            nxt = mean + np.einsum('jab,jb->ja', _noise_chol(cov), rng.standard_normal((J, 3)))
-        s[:, :3] = nxt
+        s[:, :3] = draw(s)
     mu = P.mean(axis=1)
     D = P - mu[:, None, :]
     cov = np.einsum('hja,hjb->hab', D, D) / max(1, J - 1)
@@ -323,14 +337,8 @@ def horizon_summary(
     if int(getattr(method, 'context_length', 1) or 1) != 1 or not horizons:
         return None
     H = int(max(horizons))
-    rng = np.random.default_rng(seed)
-    ens = method if isinstance(method, Ensemble) and method.k > 1 else None
-    J = int(n_samples)
-    if ens is not None:
-        J = max(ens.k, J - J % ens.k)
-    vs = getattr(method, 'var_scale', None)
-    d_scale = np.sqrt(vs) if vs is not None else np.ones(3)
-    noise_L = _noise_chol(ens.noise_cov * np.outer(d_scale, d_scale)) if ens is not None else None
+    draw = _Draws(method, n_samples, np.random.default_rng(seed))
+    J = draw.J
     hits = {int(h): [] for h in horizons}
     for tr in trajs:
         n = len(tr)
@@ -359,16 +367,7 @@ def horizon_summary(
             px, py, ps = px + (u * c - v * sn) * dtk, py + (u * sn + v * c) * dtk, ps + r * dtk
             x[..., :3] = S
             x[..., 3] = st[idx, 3]
-            flat = x.reshape(J * B, 4)
-            if ens is not None:
-                mean = ens.own_member_predictions(flat.reshape(ens.k, -1, 4)).reshape(J * B, 3)
-                y = mean + rng.standard_normal((J * B, 3)) @ noise_L.T
-            else:
-                mean, cov = method.predict_dist(flat)
-                y = mean + np.einsum(
-                    'jab,jb->ja', _noise_chol(cov), rng.standard_normal((J * B, 3))
-                )
-            S = y.reshape(J, B, 3)
+            S = draw(x.reshape(J * B, 4)).reshape(J, B, 3)
             h = k + 1
             if h in hits:
                 truth = st[starts + h, :3]
@@ -390,6 +389,69 @@ def horizon_summary(
         c['position'] = _num(a[:, 3].mean())
         out[str(h)] = {'coverage_95': c, 'n_starts': int(a.shape[0])}
     return out or None
+
+
+def fit_rollout_scale(
+    method,
+    trajs: Sequence[Trajectory],
+    level: float = 0.95,
+    n_samples: int = 50,
+    starts: Sequence[float] = (0.0,),
+    seed: int = 0,
+    max_scale: float = 100.0,
+    iterations: int = 12,
+) -> Optional[dict]:
+    """
+    Fit the per-DOF std factors that make the sampled free-run band cover ``level`` held-out.
+
+    A one-step calibrated model still draws independent noise at every step of a rollout, while
+    its real error over a rollout is autocorrelated (a bias that persists over a manoeuvre), so
+    its multi-step band is too narrow. On the held-out ``trajs`` free runs are sampled from each
+    ``starts`` fraction to the end (the measured rudder; by default from the first sample, as
+    ``evaluate`` runs them: measured, more starts weigh the short early part of the band, which
+    transfers worse to a longer run) and the factor ``c_d >= 1`` of each DOF's
+    noise draws is found by bisection in log space (the same random draws at every step of the
+    bisection) so that the share of time steps inside the 95 % band is ``level``; a DOF already
+    covered keeps 1. Returns the record (``rollout_scale``, ``raw_coverage``, ``coverage``,
+    ``n_steps``) or None without a free run to fit on (sequence models, too little data).
+    """
+    if int(getattr(method, 'context_length', 1) or 1) != 1 or not method.has_uncertainty:
+        return None
+    runs = [
+        (tr, f) for tr in trajs for f in starts if len(tr) - _start_index(len(tr), f) >= 20
+    ]
+    if not runs:
+        return None
+
+    def cover(c):
+        tot, w = np.zeros(3), 0
+        for i, (tr, f) in enumerate(runs):
+            r = sample_free_run(method, tr, f, n_samples, seed=seed + i, rollout_scale=c)
+            n = r['t'].size - 1
+            tot += band_coverage(r, tr)['coverage'] * n
+            w += n
+        return tot / w, w
+
+    raw, n_steps = cover(np.ones(3))
+    lo, hi = np.ones(3), np.full(3, float(max_scale))
+    c = np.where(raw >= level, 1.0, np.sqrt(lo * hi))
+    todo = raw < level
+    if np.any(todo):
+        for _ in range(iterations):
+            cov, _ = cover(c)
+            lo = np.where(todo & (cov < level), c, lo)
+            hi = np.where(todo & (cov >= level), c, hi)
+            c = np.where(todo, np.sqrt(lo * hi), 1.0)
+        c = np.where(todo, hi, 1.0)  # the smallest factor seen to cover
+    final, _ = cover(c)
+    return {
+        'rollout_scale': [float(v) for v in c],
+        'rollout_rule': f'bisection of the sampled free-run band to {level:.0%} coverage on the '
+        f'held-out part, runs from {", ".join(f"{f:g}" for f in starts)} of it',
+        'rollout_raw_coverage': [float(v) for v in raw],
+        'rollout_coverage': [float(v) for v in final],
+        'rollout_n_steps': int(n_steps),
+    }
 
 
 def uncertainty_summary(
@@ -460,6 +522,7 @@ __all__ = [
     'one_step_dist',
     'sample_free_run',
     'band_coverage',
+    'fit_rollout_scale',
     'free_run_summary',
     'gaussian_nll',
     'coverage',

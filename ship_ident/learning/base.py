@@ -46,6 +46,8 @@ class Method(ABC):
         self.seed = int(seed)
         self.scaler = MaxAbsScaler()
         self.var_scale: Optional[np.ndarray] = None  # held-out recalibration, per DOF
+        # held-out widening of the multi-step band (std factors per DOF; uncertainty_eval)
+        self.rollout_scale: Optional[np.ndarray] = None
 
     # -- learning ---------------------------------------------------------------------------
     @abstractmethod

@@ -584,9 +584,12 @@ def fit_variance_scale(method: Method, X: np.ndarray, Y: np.ndarray, level: floa
     }
 
 
-def calibrate(method: Method, trajs, level: float = 0.95) -> Optional[dict]:
+def calibrate(method: Method, trajs, level: float = 0.95, rollout: bool = True) -> Optional[dict]:
     """
     Fit and set ``method.var_scale`` on the held-out trajectories.
+
+    ``rollout``: then also ``method.rollout_scale``, the widening of the multi-step band
+    (:func:`ship_ident.uncertainty_eval.fit_rollout_scale`), on the same trajectories.
 
     Returns the record (None when the method has no covariance or there is nothing to calibrate
     on).
@@ -606,6 +609,13 @@ def calibrate(method: Method, trajs, level: float = 0.95) -> Optional[dict]:
         return None
     rec = fit_variance_scale(method, np.concatenate(X), np.concatenate(Y), level)
     method.var_scale = np.asarray(rec['scale'], dtype=float)
+    if rollout:
+        from ship_ident.uncertainty_eval import fit_rollout_scale
+
+        ro = fit_rollout_scale(method, trajs, level)
+        if ro is not None:
+            rec.update(ro)
+            method.rollout_scale = np.asarray(ro['rollout_scale'], dtype=float)
     return rec
 
 
@@ -647,6 +657,8 @@ def train_calibrated(
         m = build(method, seed=seed, params=params, ensemble=ensemble)
         log = m.fit(S, S_next, budget_s=budget_s, callback=callback)
         m.var_scale = np.asarray(rec['scale'], dtype=float)
+        if rec.get('rollout_scale') is not None:
+            m.rollout_scale = np.asarray(rec['rollout_scale'], dtype=float)
         rec = dict(rec, refitted_on_all=True)
     m.calibration = rec
     return m, log, rec, (S, S_next)
@@ -680,7 +692,15 @@ def apply_uncertainty_state(method: Method, state) -> None:
         raise MethodError(
             f'uncertainty calibration scale must be 3 positive numbers, got {cal!r:.80}'
         )
+    ro = cal.get('rollout_scale')
+    if ro is not None:
+        ro = np.asarray(ro, dtype=float)
+        if ro.shape != (N_OUT,) or not np.all(np.isfinite(ro)) or np.any(ro <= 0):
+            raise MethodError(
+                f'uncertainty rollout scale must be 3 positive numbers, got {cal!r:.80}'
+            )
     method.var_scale = sc
+    method.rollout_scale = ro
     method.calibration = dict(cal)
 
 

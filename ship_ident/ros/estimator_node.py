@@ -118,6 +118,15 @@ PARAMETERS = (
         read_only=True,
     ),
     params.ParamSpec(
+        'executor',
+        'events',
+        "'events': rclpy's EventsExecutor (in C++, a fraction of the CPU per message; the "
+        "SingleThreadedExecutor where this rclpy has none) or 'single': the "
+        'SingleThreadedExecutor',
+        choices=('events', 'single'),
+        read_only=True,
+    ),
+    params.ParamSpec(
         'log_period_s', 10.0, 'sensor seconds between log lines (0 = quiet)', range=(0.0, 1.0e7)
     ),
 ) + sensor_params.setting_specs(prefix='as ship-ident extract and the player: ')
@@ -131,6 +140,7 @@ class EstimatorNode(Node):
         self.params = params.declare(self, PARAMETERS)
         p = self.params.values()
         self.settings = s = sensor_params.settings_from(p)
+        self.events_executor = p['executor'] == 'events'  # read by runtime.run
         self.decoder = SensorDecoder(s)
         self.core = LiveEstimator(s)
         qos_out = QoSProfile(

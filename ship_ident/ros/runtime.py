@@ -197,16 +197,36 @@ def init_or_report(node_name: str, args, previous) -> bool:
         return False
 
 
-def spin_until_signalled(node, stop, on_error):
+def make_executor(context, events=False):
+    """
+    Return the executor a node spins in.
+
+    ``events``: rclpy's EventsExecutor (``rclpy.experimental``, in C++: a message costs a fraction
+    of what the SingleThreadedExecutor's Python wait set costs), where this rclpy has it, else the
+    SingleThreadedExecutor. Only for nodes whose callback groups are all plain (the
+    EventsExecutor does not ask a group :meth:`CallbackGroup.can_execute`, so :class:`PolledGroup`
+    subscriptions would be taken by it).
+    """
+    if events:
+        try:
+            from rclpy.experimental import EventsExecutor
+        except ImportError:  # an older Jazzy rclpy: the Python executor
+            pass
+        else:
+            return EventsExecutor(context=context)
+    return SingleThreadedExecutor(context=context)
+
+
+def spin_until_signalled(node, stop, on_error, events=False):
     """
     Spin ``node`` until ``stop`` (a list the signal handlers append to) is non-empty.
 
     An exception raised while the executor takes or handles a message (e.g. rclpy's
     ``RuntimeError: Unable to convert call argument '0' to Python object`` from ``take_message``
     when a message cannot be converted) is passed to ``on_error`` and spinning goes on: one bad
-    message must not end a node that runs for weeks.
+    message must not end a node that runs for weeks. ``events``: see :func:`make_executor`.
     """
-    executor = SingleThreadedExecutor(context=node.context)
+    executor = make_executor(node.context, events)
     executor.add_node(node)
     try:
         while not stop:
@@ -234,13 +254,14 @@ def count_and_log(node, exc):
     )
 
 
-def run(node_name: str, make_node, args=None, finish=None) -> int:
+def run(node_name: str, make_node, args=None, finish=None, events=False) -> int:
     """
     Run the body of a node's ``main(args)``.
 
     Init, build with ``make_node()``, spin until signalled, ``finish(node)`` (e.g. a final save)
     before the node is destroyed. A ShipIdentError while building or spinning is one error line
-    and status 2; a signal is a clean stop, status 0.
+    and status 2; a signal is a clean stop, status 0. ``events`` (or the node's attribute
+    ``events_executor`` where it has one): see :func:`make_executor`.
     """
     rc = 0
     node = None
@@ -258,7 +279,12 @@ def run(node_name: str, make_node, args=None, finish=None) -> int:
             if not stop:
                 node = make_node()
             if node is not None and not stop:
-                spin_until_signalled(node, stop, lambda exc: count_and_log(node, exc))
+                spin_until_signalled(
+                    node,
+                    stop,
+                    lambda exc: count_and_log(node, exc),
+                    events=getattr(node, 'events_executor', events),
+                )
         except ShipIdentError as exc:
             print(f'{node_name}: error: {exc}', file=sys.stderr)
             rc = 2

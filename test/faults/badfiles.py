@@ -184,6 +184,11 @@ def bad_model_dirs(tmp: Path):
         edit_meta=lambda m: m.update(ship='usv'),
     )
     add(
+        'bad_rollout_scale',
+        [('rollout scale',)],
+        edit_meta=lambda m: m['uncertainty']['calibration'].update(rollout_scale=[1.0, -2.0, 3.0]),
+    )
+    add(
         'config_garbage',
         [('rls', 'model', 'config')],
         edit_meta=lambda m: m.update(config={'hyperparameters': [1]}),

@@ -295,3 +295,42 @@ def test_noise_root_of_non_finite_covariances_is_zero_not_an_error():
     cov = np.stack([np.eye(3) * 4.0, np.full((3, 3), np.nan), np.eye(3) * np.inf])
     L = _noise_chol(cov)
     assert np.allclose(L[0] @ L[0].T, cov[0]) and np.all(L[1:] == 0.0)
+
+
+def test_rollout_scale_keeps_a_correct_band_and_widens_a_biased_one():
+    """
+    Check the multi-step recalibration (``fit_rollout_scale``) on synthetic data.
+
+    A correct model's free-run band already covers about 95 %: its factors stay near 1. A model
+    whose rudder gain is wrong is calibrated one step ahead (its one-step error is mostly the
+    noise) but its free-run band is far too narrow (15 % coverage); the factors fitted on one
+    held-out run widen it so that a run it never saw is covered about 80 % of the time.
+    """
+    from ship_ident.data import transitions
+    from ship_ident.learning.uncertainty import calibrate
+    from ship_ident.uncertainty_eval import fit_rollout_scale, free_run_summary
+
+    m = make_method('arx')
+    m.fit(*transitions([_trajectory(3000, 5)]))
+    rec = fit_rollout_scale(m, [_trajectory(600, 6)], n_samples=60)
+    assert rec['rollout_n_steps'] == 599
+    assert np.all(np.asarray(rec['rollout_scale']) <= 1.6), rec
+    global A
+    a_true = A
+    try:
+        A = a_true.copy()
+        A[:, 3] *= 0.6  # the model learns a rudder 40 % weaker than the one of the test runs
+        biased = make_method('arx')
+        biased.fit(*transitions([_trajectory(3000, 7)]))
+    finally:
+        A = a_true
+    held, fresh = _trajectory(900, 8), _trajectory(900, 9)
+    rec = calibrate(biased, [held])
+    c = np.asarray(rec['rollout_scale'])
+    np.testing.assert_array_equal(biased.rollout_scale, c)
+    assert np.all(c >= 1.0) and np.max(c) > 1.5, rec
+    assert min(rec['rollout_coverage']) >= 0.93, rec
+    widened = free_run_summary(biased, [fresh], n_samples=60)['coverage_95']['mean']
+    biased.rollout_scale = None
+    raw = free_run_summary(biased, [fresh], n_samples=60)['coverage_95']['mean']
+    assert raw < 0.3 and widened >= 0.75, (raw, widened, rec)

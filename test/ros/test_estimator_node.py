@@ -66,14 +66,24 @@ def test_estimator_fed_a_bag_equals_the_players_causal_estimate(
     assert float(diag['innovation_nis_mean']) < 6.0  # consistent fixes: about 2
 
 
-def test_auto_rudder_type(ros_executable, colcon_install, tmp_path, tmp_path_factory):
-    """rudder_type auto (the default) subscribes with the type of the rudder topic's publisher."""
+@pytest.mark.parametrize('executor', ['events', 'single'])
+def test_auto_rudder_type(ros_executable, colcon_install, tmp_path, tmp_path_factory, executor):
+    """
+    Check that rudder_type auto (the default) subscribes with the rudder publisher's type.
+
+    With either executor (the EventsExecutor by default, the SingleThreadedExecutor on request)
+    the states are the same.
+    """
     d = tmp_path_factory.mktemp('bags_f')
     bag, _, _ = make_bag(
         'usv', 'zigzag', 15.0, None, 20.0, 8, str(d / 'zz20js'), rudder_type='jointstate'
     )
     log, rec = feed(
-        ros_executable, colcon_install, tmp_path, bag, {'max_stamp_skew_s': '1000000000.0'}
+        ros_executable,
+        colcon_install,
+        tmp_path,
+        bag,
+        {'max_stamp_skew_s': '1000000000.0', 'executor': executor},
     )
     res = estimate(read_sensors(bag, ExtractSettings(max_stamp_skew_s=1e9)), causal=True)
     assert 'subscribed as sensor_msgs/msg/JointState' in log
