@@ -862,3 +862,21 @@ def test_demo_on_a_bag_through_the_live_estimator(tmp_path):
     assert summary['horizon']['rls']['h_s'] == pytest.approx(3.0)
     assert summary['holdout_turning_30'] == {}
     assert (out / 'demo.png').stat().st_size > 10_000
+
+
+def test_window_rmse_shrunk_is_the_rmse_of_the_shrunk_publication():
+    """``rmse_shrunk`` equals the RMSE of ``s + lam (f(s) - s)`` computed by hand."""
+    from ship_ident.online.metrics import WindowMetrics
+
+    rng = np.random.default_rng(3)
+    w = WindowMetrics(size=50)
+    S = rng.normal(size=(80, 4))
+    Sn = S + rng.normal(scale=0.1, size=(80, 4))
+    P = S[:, :3] + 0.5 * (Sn[:, :3] - S[:, :3]) + rng.normal(scale=0.05, size=(80, 3))
+    for s, sn, p in zip(S, Sn, P):
+        w.add(s, sn, {'m': p})
+    lam = np.array([0.2, 0.7, 1.0])
+    pub = S[-50:, :3] + lam * (P[-50:] - S[-50:, :3])
+    want = np.sqrt(np.mean((pub - Sn[-50:, :3]) ** 2, axis=0))
+    np.testing.assert_allclose(w.rmse_shrunk('m', lam), want, rtol=1e-12)
+    np.testing.assert_allclose(w.rmse_shrunk('m', np.ones(3)), w.rmse('m'), rtol=1e-12)

@@ -359,12 +359,12 @@ class OnlineIdentifier:
                 self.metric_scale = np.where(self._maxabs > 0, self._maxabs, 1.0)
         self._eval_counter += 1
         if self._eval_counter % 10 == 0:
-            if self.config.method == 'best':
-                self._update_selector()
             for name in (self.agent_label, 'rls'):
                 lam = self.window.shrink(name) if name else None
                 if lam is not None:
                     self.shrink[name] = lam
+            if self.config.method == 'best':
+                self._update_selector()
 
     @property
     def last_predictions(self) -> Tuple[Optional[float], Dict[str, np.ndarray]]:
@@ -439,9 +439,16 @@ class OnlineIdentifier:
         return out
 
     def _update_selector(self):
+        """
+        Score the candidates of ``best`` on the window.
+
+        Each as it would be published: shrunk by its factor when ``shrink_to_persistence`` (so
+        the choice is between the publications, not between the raw models).
+        """
         scores = {}
         for name in self.selector.candidates:
-            r = self.window.rmse(name)
+            lam = self.shrink.get(name) if self.config.shrink_to_persistence else None
+            r = self.window.rmse(name) if lam is None else self.window.rmse_shrunk(name, lam)
             if r is not None and self.metric_scale is not None:
                 scores[name] = float(np.mean(r / self.metric_scale))
         self.selector.update(scores)

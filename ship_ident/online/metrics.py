@@ -88,6 +88,21 @@ class WindowMetrics:
         a = r[1][r[0]]
         return np.sqrt(np.mean(a * a, axis=0))
 
+    def rmse_shrunk(self, name: str, lam: np.ndarray) -> Optional[np.ndarray]:
+        """
+        Return the window RMSE per DOF (SI) of ``name`` published shrunk by ``lam``.
+
+        The prediction ``s + lam (f(s) - s)`` (what ``shrink_to_persistence`` publishes), or None
+        when the predictor has fewer than 2 rows.
+        """
+        r = self._rows(name)
+        if r is None or np.count_nonzero(r[0]) < 2:
+            return None
+        ok, e = r
+        e = e[ok]
+        a = e + (np.asarray(lam, dtype=float) - 1.0) * (e + self._incr[: self._n][ok])
+        return np.sqrt(np.mean(a * a, axis=0))
+
     def shrink(self, name: str, min_rows: int = 50) -> Optional[np.ndarray]:
         """
         Return the per-DOF shrink factor of ``name``'s predicted increment.
