@@ -18,5 +18,6 @@ autopilot:
     horizon_s: 0.0
     mpc_blocks: 5
     mpc_max_iter: 6
+    mpc_disturbance_gain: 0.5
     max_heading_age_s: 1.0
     qos_depth: 10

@@ -51,6 +51,17 @@ in one batched rollout (all perturbed sequences advance together through ``predi
 (N, 4) batch), warm-started from the previous plan shifted by a control period.
 Each solve's wall time is measured (:attr:`HeadingMPC.solve_times`).
 
+Offset-free MPC (``disturbance_gain`` > 0, the default): an identified model is biased somewhere
+(a zigzag-trained model predicts too little yaw for a rudder held off zero), and an MPC with a
+biased model settles off the setpoint. As in offset-free MPC with an integrating disturbance model
+(Pannocchia & Rawlings 2003, AIChE J. 49(2); Maeder, Borrelli & Morari 2009, Automatica 45(10)),
+the plan's rollout adds a constant disturbance ``d`` to every predicted [u, v, r] step, estimated
+at each solve from the last control period: the measured state against the model's prediction
+of it from the previous solve's state with the command then sent (through the servo model),
+``d <- d + disturbance_gain * (s_measured - s_predicted) / n`` with ``n`` the period's model
+steps. The true model keeps ``d`` near 0; an update is skipped after a gap (more than 4 periods)
+or a non-finite error.
+
 :class:`TrueModelPredictor` wraps a simulator ship model as such a predictor (RK4 with the ship's
 sub-step over one dt, rudder held): MPC on the true model, through the same interface.
 
@@ -302,6 +313,7 @@ class MPCConfig:
     w_terminal: float = 5.0  # terminal heading-error and yaw-rate weight
     max_iter: int = 6  # residual evaluations per solve (least_squares max_nfev)
     fd_step: float = 1e-3  # rad, forward-difference step of the gradient
+    disturbance_gain: float = 0.5  # offset-free MPC: integrating disturbance estimate (0 = off)
 
     @classmethod
     def for_ship(cls, ship: str, **kw) -> 'MPCConfig':
@@ -351,9 +363,38 @@ class HeadingMPC:
         self._plan: Optional[np.ndarray] = None
         self.solve_times: List[float] = []
         self.n_evaluations: List[int] = []
+        self.disturbance = np.zeros(3)  # d per model step, [u, v, r] (core units)
+        self._previous = None  # (t, state, command) of the last solve
 
     def reset(self) -> None:
         self._plan = None
+        self.disturbance = np.zeros(3)
+        self._previous = None
+
+    def _rollout_held(self, s0, command: float, steps: int) -> np.ndarray:
+        """State [u, v, r, delta] after ``steps`` model steps from ``s0`` with ``command`` held."""
+        s = np.asarray(s0, dtype=float).reshape(1, 4)
+        cmd = np.array([command])
+        for _ in range(steps):
+            d_new = self.servo.step(s[:, 3], cmd, self.dt)
+            nxt = np.asarray(self.predictor.predict(s), dtype=float).reshape(1, 3)
+            nxt = nxt + self.disturbance
+            s = np.column_stack([nxt, d_new])
+        return s[0]
+
+    def _update_disturbance(self, t: float, s0: np.ndarray) -> None:
+        """Offset-free MPC: move ``disturbance`` by the last period's prediction error."""
+        gain = self.config.disturbance_gain
+        prev, self._previous = self._previous, None
+        if gain <= 0 or prev is None:
+            return
+        t_prev, s_prev, cmd_prev = prev
+        n = int(round((t - t_prev) / self.dt))
+        if n < 1 or n > 4 * self.period_steps:
+            return  # a gap: the estimate keeps its value
+        err = s0[:3] - self._rollout_held(s_prev, cmd_prev, n)[:3]
+        if np.all(np.isfinite(err)):
+            self.disturbance = self.disturbance + gain * err / n
 
     def residuals(self, s0, psi0: float, psi_d: float, plans: np.ndarray) -> np.ndarray:
         """
@@ -370,9 +411,10 @@ class HeadingMPC:
         out = np.empty((n, 3 * H + 2 + self.n_blocks))
         we, wr, wd = math.sqrt(dt), math.sqrt(dt * c.w_r) * tr, math.sqrt(dt * c.w_rate) * tr
         cmds = plans[:, self.block_of_step]
+        dist = self.disturbance
         for k in range(H):
             d_new = self.servo.step(s[:, 3], cmds[:, k], dt)
-            nxt = np.asarray(self.predictor.predict(s), dtype=float).reshape(n, 3)
+            nxt = np.asarray(self.predictor.predict(s), dtype=float).reshape(n, 3) + dist
             psi = psi + s[:, 2] * dt
             out[:, 3 * k] = we * ssa(psi - psi_d)
             out[:, 3 * k + 1] = wr * nxt[:, 2]
@@ -401,6 +443,7 @@ class HeadingMPC:
         t0 = time.perf_counter()
         c = self.config
         s0 = np.asarray(state, dtype=float).reshape(4)
+        self._update_disturbance(float(t), s0)
         self._last_command = float(s0[3]) if self._plan is None else float(self._plan[0])
         nb = self.n_blocks
         bound = self.servo.max_angle
@@ -440,6 +483,7 @@ class HeadingMPC:
         )
         plan = np.clip(res.x, -bound, bound)
         self._plan = plan
+        self._previous = (float(t), s0.copy(), float(plan[0]))
         self.solve_times.append(time.perf_counter() - t0)
         self.n_evaluations.append(evals[0])
         return float(plan[0])

@@ -55,6 +55,42 @@ def test_mpc_on_the_true_model_settles_a_30_degree_change():
     assert len(mpc.solve_times) == m['solves'] > 0
 
 
+class _BiasedYaw:
+    """The true USV model with a constant bias of its predicted r (rad/s per model step)."""
+
+    context_length = 1
+    ready = True
+
+    def __init__(self, bias):
+        self.base, self.bias = C.TrueModelPredictor('usv', 0.1), bias
+
+    def predict(self, s):
+        p = np.array(self.base.predict(s), dtype=float)
+        p[..., 2] += self.bias
+        return p
+
+
+@pytest.mark.parametrize('gain', [0.0, 0.5])
+def test_offset_free_mpc_removes_a_model_bias(gain):
+    """
+    Check the integrating disturbance estimate on a biased model.
+
+    Without it (gain 0) a model that predicts a yaw drift makes the MPC hold the ship off the
+    setpoint; with it the disturbance converges to minus the bias and the change settles.
+    """
+    mpc = C.make_mpc('usv', _BiasedYaw(1e-3), 0.1, max_iter=4, disturbance_gain=gain)
+    res = C.heading_change('usv', mpc, 30.0, 25.0, control_period_s=mpc.config.control_period_s)
+    m = res.metrics
+    if gain == 0.0:
+        assert m['steady_error_deg'] > 0.5 and not math.isfinite(m['settling_s']), m
+        assert np.all(mpc.disturbance == 0.0)
+    else:
+        assert m['steady_error_deg'] < 0.1 and m['settling_s'] < 12.0, m
+        assert abs(mpc.disturbance[2] + 1e-3) < 1e-5, mpc.disturbance
+    mpc.reset()
+    assert np.all(mpc.disturbance == 0.0)
+
+
 def test_mpc_refuses_window_models_and_untrained_ones():
     class Seq:
         context_length = 10

@@ -162,6 +162,14 @@ PARAMETERS = (
         read_only=True,
     ),
     params.ParamSpec(
+        'mpc_disturbance_gain',
+        0.5,
+        'mpc: gain of the integrating disturbance estimate (offset-free MPC: a biased model '
+        'still settles on the setpoint); 0 = off',
+        range=(0.0, 1.0),
+        read_only=True,
+    ),
+    params.ParamSpec(
         'max_heading_age_s',
         1.0,
         'a state more than this (s) from the last odom '
@@ -288,7 +296,11 @@ class AutopilotNode(Node):
             raise AutopilotError(
                 f'{self.model_path}: the model does not record its sample ' 'interval dt'
             )
-        cfg = {'blocks': p['mpc_blocks'], 'max_iter': p['mpc_max_iter']}
+        cfg = {
+            'blocks': p['mpc_blocks'],
+            'max_iter': p['mpc_max_iter'],
+            'disturbance_gain': p['mpc_disturbance_gain'],
+        }
         if p['horizon_s'] > 0:
             cfg['horizon_s'] = p['horizon_s']
         if p['control_period_s'] > 0:
