@@ -193,6 +193,12 @@ def main():
     )
     ap.add_argument('--no-true', action='store_true', help='skip MPC on the true model')
     ap.add_argument(
+        '--disturbance-gain',
+        type=float,
+        default=C.MPCConfig.disturbance_gain,
+        help='offset-free MPC gain (0: off, the MPC as before 2026-12-17 15:10)',
+    )
+    ap.add_argument(
         '--trainer-priority',
         default='normal',
         choices=['idle', 'background', 'normal'],
@@ -230,7 +236,7 @@ def main():
             if ch not in mpc_changes:
                 predictors = {}
             for name, pred in predictors.items():
-                mpc = C.make_mpc(ship, pred, DT)
+                mpc = C.make_mpc(ship, pred, DT, disturbance_gain=args.disturbance_gain)
                 t0 = time.time()
                 runs[name] = (
                     C.heading_change(
@@ -241,7 +247,7 @@ def main():
                 print(f'  {ship} {ch:g} deg {name}: {time.time() - t0:.0f} s wall', flush=True)
             if online is not None and online[0] is not None and ch in mpc_changes:
                 agent = online[0]
-                mpc = C.make_mpc(ship, agent, DT)
+                mpc = C.make_mpc(ship, agent, DT, disturbance_gain=args.disturbance_gain)
                 # the same run: the ship as the learning phase left it (a copy for each change);
                 # the MPC holds the heading, then makes the change
                 run = copy.deepcopy(online[1])
@@ -262,8 +268,11 @@ def main():
             for name, (res, period) in runs.items():
                 results.append((ship, ch, name, res.metrics, period))
             if ch in mpc_changes:
+                # from the heading the setpoint changed from (the one held before the change),
+                # so that the line at the change is the setpoint even when a run drifted first
                 curves[(ship, ch)] = {
-                    n: (r.t, np.degrees(r.psi - r.psi[0]) + 0.0) for n, (r, _) in runs.items()
+                    n: (r.t, np.degrees(r.psi - (r.psi_d - math.radians(r.change_deg))))
+                    for n, (r, _) in runs.items()
                 }
             # the identified models as simulators of the PD loop
             true_pd = runs['pd'][0].metrics
