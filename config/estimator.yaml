@@ -9,6 +9,7 @@ estimator:
     sensor_qos: best_effort             # reliability of the sensor subscriptions: 'best_effort' (matches every driver) or 'reliable' (best_effort | reliable)
     qos_depth: 100                      # keep-last depth of the sensor subscriptions [1, 10000]
     diagnostics_period_s: 1.0           # wall seconds between /diagnostics messages [0.05, 3600]
+    executor: events                    # 'events': rclpy's EventsExecutor (C++; the SingleThreadedExecutor where rclpy has none) or 'single' (events | single)
     log_period_s: 10.0                  # sensor seconds between log lines (0 = quiet) [0, 1e+07]
     gps_topic: '/gps/fix'               # extract: GPS topic (sensor_msgs/NavSatFix)
     imu_topic: '/imu/data'              # extract: IMU topic (sensor_msgs/Imu: orientation of the FLU body in ENU, REP 145)
