@@ -38,18 +38,19 @@ import statistics
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 
 import numpy as np
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, REPO)
+sys.path.insert(0, os.path.join(REPO, 'test'))
 
 from ship_ident.bagio import live  # noqa: E402
 from ship_ident.bagio.estimate import NS, batch_estimate, errors_vs_truth  # noqa: E402
 from ship_ident.bagio.read import ExtractSettings, read_sensors  # noqa: E402
 from ship_ident.data import read_csv  # noqa: E402
+from proctools import SpinThread  # noqa: E402
 
 BAGS = os.path.join(REPO, 'bags')
 TARGET = {'u': 0.04, 'v': 0.04, 'r_deg_s': 0.15}
@@ -263,7 +264,7 @@ except BaseException:
 
 def _feed_once(bag, seconds, bare=False, executor='events', live=True):
     """
-    One node run fed at real time; (latencies ms, node p99 ms from /diagnostics, CPU %).
+    One node run fed at real time; (latencies ms, in-node (p50, p99) ms of /diagnostics, CPU %).
 
     ``bare``: instead of the estimator, a node that subscribes to the same topics and publishes a
     state and a rudder every 5th IMU message, doing nothing else (the cost of rclpy alone).
@@ -351,14 +352,7 @@ def _feed_once(bag, seconds, bare=False, executor='events', live=True):
 
     ex = EventsExecutor(context=node.context)
     ex.add_node(node)
-    running = [True]
-
-    def take():
-        while running[0]:
-            ex.spin_once(timeout_sec=0.05)
-
-    taker = threading.Thread(target=take, daemon=True)
-    taker.start()
+    taker = SpinThread(ex)
     sent = []
     c0, w0 = cpu(), time.perf_counter()
     for topic, msg, ns in converted:
@@ -376,9 +370,7 @@ def _feed_once(bag, seconds, bare=False, executor='events', live=True):
         sent.append(time.perf_counter())
     c1, w1 = cpu(), time.perf_counter()
     time.sleep(2.0)
-    running[0] = False
-    taker.join()
-    ex.shutdown(timeout_sec=1.0)
+    taker.close()
     proc.send_signal(2)
     try:
         err = proc.communicate(timeout=20)[1]
@@ -395,8 +387,8 @@ def _feed_once(bag, seconds, bare=False, executor='events', live=True):
         i = int(np.searchsorted(sent, a)) - 1
         if i >= 0:
             lat.append((a - sent[i]) * 1e3)
-    node_p99 = (float(diag.get('latency_ms_p50', 'nan')), float(diag.get('latency_ms_p99', 'nan')))
-    return np.array(lat), node_p99, 100.0 * (c1 - c0) / (w1 - w0), len(arrivals)
+    node_lat = (float(diag.get('latency_ms_p50', 'nan')), float(diag.get('latency_ms_p99', 'nan')))
+    return np.array(lat), node_lat, 100.0 * (c1 - c0) / (w1 - w0), len(arrivals)
 
 
 def latency_cpu(repeat, seconds, executors, live):
@@ -428,17 +420,17 @@ def latency_cpu(repeat, seconds, executors, live):
                 f'  run {k + 1}, {ex}: bare rclpy node (the same topics, no work): {bn} states, '
                 f'p99 {r["bare"][-1][0]:.2f} ms, CPU {bcpu:.1f} % of a core'
             )
-            lat, node_p99, cpu, n = _feed_once(bag, seconds, executor=ex, live=live)
+            lat, node_lat, cpu, n = _feed_once(bag, seconds, executor=ex, live=live)
             r['p50'].append(float(np.percentile(lat, 50)))
             r['p99'].append(float(np.percentile(lat, 99)))
-            r['node'].append(node_p99[1])
-            r['node50'].append(node_p99[0])
+            r['node50'].append(node_lat[0])
+            r['node'].append(node_lat[1])
             r['cpu'].append(cpu)
             print(
                 f'  run {k + 1}, {ex}: estimator {n} states; last sensor message -> state here '
                 'p50 '
                 f'{r["p50"][-1]:.2f} ms, p99 {r["p99"][-1]:.2f} ms, max {lat.max():.2f} ms; in '
-                f'the node (callback -> publish) p50 {node_p99[0]:.2f}, p99 {node_p99[1]:.2f} ms; '
+                f'the node (callback -> publish) p50 {node_lat[0]:.2f}, p99 {node_lat[1]:.2f} ms; '
                 f'CPU {cpu:.1f} % of a core'
             )
     print()

@@ -371,15 +371,22 @@ class HeadingMPC:
         self.disturbance = np.zeros(3)
         self._previous = None
 
+    def _advance(self, s: np.ndarray, cmds: np.ndarray) -> np.ndarray:
+        """
+        Return the next states (N, 4) of states ``s`` (N, 4) under the rudder commands ``cmds``.
+
+        The model's prediction plus the disturbance estimate, the rudder through the servo model.
+        """
+        d_new = self.servo.step(s[:, 3], cmds, self.dt)
+        nxt = np.asarray(self.predictor.predict(s), dtype=float).reshape(s.shape[0], 3)
+        return np.column_stack([nxt + self.disturbance, d_new])
+
     def _rollout_held(self, s0, command: float, steps: int) -> np.ndarray:
         """State [u, v, r, delta] after ``steps`` model steps from ``s0`` with ``command`` held."""
         s = np.asarray(s0, dtype=float).reshape(1, 4)
         cmd = np.array([command])
         for _ in range(steps):
-            d_new = self.servo.step(s[:, 3], cmd, self.dt)
-            nxt = np.asarray(self.predictor.predict(s), dtype=float).reshape(1, 3)
-            nxt = nxt + self.disturbance
-            s = np.column_stack([nxt, d_new])
+            s = self._advance(s, cmd)
         return s[0]
 
     def _update_disturbance(self, t: float, s0: np.ndarray) -> None:
@@ -411,15 +418,13 @@ class HeadingMPC:
         out = np.empty((n, 3 * H + 2 + self.n_blocks))
         we, wr, wd = math.sqrt(dt), math.sqrt(dt * c.w_r) * tr, math.sqrt(dt * c.w_rate) * tr
         cmds = plans[:, self.block_of_step]
-        dist = self.disturbance
         for k in range(H):
-            d_new = self.servo.step(s[:, 3], cmds[:, k], dt)
-            nxt = np.asarray(self.predictor.predict(s), dtype=float).reshape(n, 3) + dist
+            nxt = self._advance(s, cmds[:, k])
             psi = psi + s[:, 2] * dt
             out[:, 3 * k] = we * ssa(psi - psi_d)
             out[:, 3 * k + 1] = wr * nxt[:, 2]
-            out[:, 3 * k + 2] = (wd / dt) * (d_new - s[:, 3])
-            s = np.column_stack([nxt, d_new])
+            out[:, 3 * k + 2] = (wd / dt) * (nxt[:, 3] - s[:, 3])
+            s = nxt
         wt = math.sqrt(c.w_terminal * tr)
         out[:, 3 * H] = wt * ssa(psi - psi_d)
         out[:, 3 * H + 1] = wt * tr * s[:, 2]

@@ -412,8 +412,9 @@ def fit_rollout_scale(
     transfers worse to a longer run) and the factor ``c_d >= 1`` of each DOF's
     noise draws is found by bisection in log space (the same random draws at every step of the
     bisection) so that the share of time steps inside the 95 % band is ``level``; a DOF already
-    covered keeps 1. Returns the record (``rollout_scale``, ``raw_coverage``, ``coverage``,
-    ``n_steps``) or None without a free run to fit on (sequence models, too little data).
+    covered keeps 1. Returns the record (``rollout_scale``, ``rollout_raw_coverage``,
+    ``rollout_coverage``, ``rollout_n_steps``, ``rollout_rule``) or None without a free run to fit
+    on (sequence models, too little data).
     """
     if int(getattr(method, 'context_length', 1) or 1) != 1 or not method.has_uncertainty:
         return None
@@ -433,17 +434,18 @@ def fit_rollout_scale(
         return tot / w, w
 
     raw, n_steps = cover(np.ones(3))
-    lo, hi = np.ones(3), np.full(3, float(max_scale))
-    c = np.where(raw >= level, 1.0, np.sqrt(lo * hi))
+    c, final = np.ones(3), raw
     todo = raw < level
     if np.any(todo):
+        lo, hi = np.ones(3), np.full(3, float(max_scale))
+        c = np.where(todo, np.sqrt(lo * hi), 1.0)
         for _ in range(iterations):
             cov, _ = cover(c)
             lo = np.where(todo & (cov < level), c, lo)
             hi = np.where(todo & (cov >= level), c, hi)
             c = np.where(todo, np.sqrt(lo * hi), 1.0)
         c = np.where(todo, hi, 1.0)  # the smallest factor seen to cover
-    final, _ = cover(c)
+        final, _ = cover(c)
     return {
         'rollout_scale': [float(v) for v in c],
         'rollout_rule': f'bisection of the sampled free-run band to {level:.0%} coverage on the '

@@ -9,6 +9,7 @@ benchmark that chooses its own DDS domain can use it.
 import os
 import signal
 import subprocess
+import threading
 from pathlib import Path
 
 
@@ -72,6 +73,37 @@ def stop_process(p: subprocess.Popen, timeout: float = 20.0, sig=signal.SIGINT):
         p.kill()
         p.wait(10)
     return p.returncode
+
+
+class SpinThread:
+    """
+    Spin an rclpy executor in a daemon thread until :meth:`close` (or the end of a ``with``).
+
+    ``spin_once(timeout_sec)`` in a loop, so that closing takes at most that long; :meth:`close`
+    joins the thread (up to ``join_s``) and shuts the executor down. The caller keeps the main
+    thread for its own pacing (a feeder that sleeps to each message's time, a test driver).
+    """
+
+    def __init__(self, executor, timeout_sec: float = 0.05, join_s: float = 5.0):
+        self.executor, self._timeout, self._join_s = executor, timeout_sec, join_s
+        self._running = True
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self):
+        while self._running:
+            self.executor.spin_once(timeout_sec=self._timeout)
+
+    def close(self):
+        self._running = False
+        self._thread.join(self._join_s)
+        self.executor.shutdown(timeout_sec=1.0)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
 
 
 def add_install_paths(env: dict, install_dir) -> dict:

@@ -865,7 +865,7 @@ def test_demo_on_a_bag_through_the_live_estimator(tmp_path):
 
 
 def test_window_rmse_shrunk_is_the_rmse_of_the_shrunk_publication():
-    """``rmse_shrunk`` equals the RMSE of ``s + lam (f(s) - s)`` computed by hand."""
+    """``rmse(name, lam)`` equals the RMSE of ``s + lam (f(s) - s)`` computed by hand."""
     from ship_ident.online.metrics import WindowMetrics
 
     rng = np.random.default_rng(3)
@@ -878,5 +878,5 @@ def test_window_rmse_shrunk_is_the_rmse_of_the_shrunk_publication():
     lam = np.array([0.2, 0.7, 1.0])
     pub = S[-50:, :3] + lam * (P[-50:] - S[-50:, :3])
     want = np.sqrt(np.mean((pub - Sn[-50:, :3]) ** 2, axis=0))
-    np.testing.assert_allclose(w.rmse_shrunk('m', lam), want, rtol=1e-12)
-    np.testing.assert_allclose(w.rmse_shrunk('m', np.ones(3)), w.rmse('m'), rtol=1e-12)
+    np.testing.assert_allclose(w.rmse('m', lam), want, rtol=1e-12)
+    np.testing.assert_allclose(w.rmse('m', np.ones(3)), w.rmse('m'), rtol=1e-12)

@@ -656,9 +656,7 @@ def train_calibrated(
         S, S_next = transitions(train_slices)
         m = build(method, seed=seed, params=params, ensemble=ensemble)
         log = m.fit(S, S_next, budget_s=budget_s, callback=callback)
-        m.var_scale = np.asarray(rec['scale'], dtype=float)
-        if rec.get('rollout_scale') is not None:
-            m.rollout_scale = np.asarray(rec['rollout_scale'], dtype=float)
+        apply_uncertainty_state(m, {'calibration': rec})  # the variance and rollout scales
         rec = dict(rec, refitted_on_all=True)
     m.calibration = rec
     return m, log, rec, (S, S_next)

@@ -448,7 +448,7 @@ class OnlineIdentifier:
         scores = {}
         for name in self.selector.candidates:
             lam = self.shrink.get(name) if self.config.shrink_to_persistence else None
-            r = self.window.rmse(name) if lam is None else self.window.rmse_shrunk(name, lam)
+            r = self.window.rmse(name, lam)
             if r is not None and self.metric_scale is not None:
                 scores[name] = float(np.mean(r / self.metric_scale))
         self.selector.update(scores)

@@ -80,27 +80,20 @@ class WindowMetrics:
         r = self._rows(name)
         return 0 if r is None else int(np.count_nonzero(r[0]))
 
-    def rmse(self, name: str) -> Optional[np.ndarray]:
-        """Window RMSE per DOF (SI), or None when the predictor has fewer than 2 rows."""
-        r = self._rows(name)
-        if r is None or np.count_nonzero(r[0]) < 2:
-            return None
-        a = r[1][r[0]]
-        return np.sqrt(np.mean(a * a, axis=0))
-
-    def rmse_shrunk(self, name: str, lam: np.ndarray) -> Optional[np.ndarray]:
+    def rmse(self, name: str, lam: Optional[np.ndarray] = None) -> Optional[np.ndarray]:
         """
-        Return the window RMSE per DOF (SI) of ``name`` published shrunk by ``lam``.
+        Return the window RMSE per DOF (SI), or None when the predictor has fewer than 2 rows.
 
-        The prediction ``s + lam (f(s) - s)`` (what ``shrink_to_persistence`` publishes), or None
-        when the predictor has fewer than 2 rows.
+        ``lam``: of the prediction published shrunk by it, ``s + lam (f(s) - s)`` (what
+        ``shrink_to_persistence`` publishes).
         """
         r = self._rows(name)
         if r is None or np.count_nonzero(r[0]) < 2:
             return None
         ok, e = r
-        e = e[ok]
-        a = e + (np.asarray(lam, dtype=float) - 1.0) * (e + self._incr[: self._n][ok])
+        a = e[ok]
+        if lam is not None:  # e + (lam - 1) df, df = e + dy the predicted increment
+            a = a + (np.asarray(lam, dtype=float) - 1.0) * (a + self._incr[: self._n][ok])
         return np.sqrt(np.mean(a * a, axis=0))
 
     def shrink(self, name: str, min_rows: int = 50) -> Optional[np.ndarray]:

@@ -254,14 +254,14 @@ def count_and_log(node, exc):
     )
 
 
-def run(node_name: str, make_node, args=None, finish=None, events=False) -> int:
+def run(node_name: str, make_node, args=None, finish=None) -> int:
     """
     Run the body of a node's ``main(args)``.
 
     Init, build with ``make_node()``, spin until signalled, ``finish(node)`` (e.g. a final save)
     before the node is destroyed. A ShipIdentError while building or spinning is one error line
-    and status 2; a signal is a clean stop, status 0. ``events`` (or the node's attribute
-    ``events_executor`` where it has one): see :func:`make_executor`.
+    and status 2; a signal is a clean stop, status 0. A node with a true ``events_executor``
+    attribute spins in the EventsExecutor (:func:`make_executor`).
     """
     rc = 0
     node = None
@@ -283,7 +283,7 @@ def run(node_name: str, make_node, args=None, finish=None, events=False) -> int:
                     node,
                     stop,
                     lambda exc: count_and_log(node, exc),
-                    events=getattr(node, 'events_executor', events),
+                    events=getattr(node, 'events_executor', False),
                 )
         except ShipIdentError as exc:
             print(f'{node_name}: error: {exc}', file=sys.stderr)

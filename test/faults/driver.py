@@ -66,6 +66,7 @@ Exit 0 when the plan ran, 1 when the node under test never showed up.
 import argparse
 import json
 import math
+import os
 import random
 import sys
 import threading
@@ -84,6 +85,9 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import TwistStamped
 from nav_msgs.msg import Odometry, Path
 from std_msgs.msg import Float64
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # test/
+from proctools import SpinThread  # noqa: E402
 
 NS = 1_000_000_000
 INT32_MAX = 2**31 - 1
@@ -847,14 +851,7 @@ def main():
     node = Driver(plan)
     ex = SingleThreadedExecutor()
     ex.add_node(node)
-    spinning = [True]
-
-    def spin_loop():
-        while spinning[0]:
-            ex.spin_once(timeout_sec=0.05)
-
-    spin = threading.Thread(target=spin_loop, daemon=True)
-    spin.start()
+    spin = SpinThread(ex)
     runner = Runner(node, plan)
     result = {'plan': plan, 'phases': [], 'errors': []}
     rc = 0
@@ -906,9 +903,7 @@ def main():
     finally:
         with open(args.out, 'w') as f:
             json.dump(result, f, default=float)
-        spinning[0] = False
-        spin.join(5.0)
-        ex.shutdown(timeout_sec=1.0)
+        spin.close()
         node.destroy_node()
         rclpy.try_shutdown()
     return rc
