@@ -144,8 +144,10 @@ def test_three_vessels_in_namespaces_without_crosstalk(ros_executable, colcon_in
         own = [p for p in preds if _ms(p[0]) in stamps[v]]
         assert len(own) >= 0.95 * len(preds), (v, len(own), len(preds))
         for w in VESSELS:
-            if w != v:
-                assert not stamps[v] & stamps[w]
+            if w != v:  # exact ns: vessels started in the same millisecond share ms stamps
+                assert not {s[0] for s in rec['records'][v]['state']} & {
+                    s[0] for s in rec['records'][w]['state']
+                }
         states = {_ms(s[0]): np.array(s[1:4]) for s in rec['records'][v]['state']}
         err, pers = [], []
         for p in preds:
