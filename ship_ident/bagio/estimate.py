@@ -197,27 +197,55 @@ class BodyVelocityKF:
         self._I = np.eye(6)
 
     def transition(self, dt: float, psi: float, r: float, fx: float, fy: float):
+        """
+        Return ``(F, g, Q)`` of a step ``dt`` with the held inputs.
+
+        ``x' = A x + B f`` discretised to second order, ``F = I + A dt + (A dt)^2 / 2`` (A: the
+        position rows ``R(psi)`` on u, v; aided, the rotation ``r`` between u and v and the
+        biases' ``-1``), ``g`` the specific force integrated, ``Q`` the white-acceleration noise
+        (Simon 2006, Sec. 1.4). Written out entry by entry: one array each, no 6 x 6 products
+        (this runs for every IMU sample).
+        """
         c, s = math.cos(psi), math.sin(psi)
-        A = np.zeros((6, 6))
-        A[0, 2], A[0, 3], A[1, 2], A[1, 3] = c, -s, s, c
+        cd, sd = c * dt, s * dt
+        h = 0.5 * dt * dt
         if self.aided:
-            A[2, 3], A[3, 2] = r, -r
-            A[2, 4] = A[3, 5] = -1.0
-        Ad = A * dt
-        F = self._I + Ad + 0.5 * Ad @ Ad
-        Rm = np.array([[c, -s], [s, c]])
-        g = np.zeros(6)
-        if self.aided:
-            f = np.array([fx, fy])
-            g[0:2] = 0.5 * dt * dt * (Rm @ f)
-            g[2:4] = dt * f
-        Q = np.zeros((6, 6))
+            rd = r * dt
+            F = np.array(
+                [
+                    [1.0, 0.0, cd + h * s * r, -sd + h * c * r, -h * c, h * s],
+                    [0.0, 1.0, sd - h * c * r, cd + h * s * r, -h * s, -h * c],
+                    [0.0, 0.0, 1.0 - h * r * r, rd, -dt, -h * r],
+                    [0.0, 0.0, -rd, 1.0 - h * r * r, h * r, -dt],
+                    [0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                    [0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                ]
+            )
+            g = np.array([h * (c * fx - s * fy), h * (s * fx + c * fy), dt * fx, dt * fy, 0.0, 0.0])
+        else:
+            F = np.array(
+                [
+                    [1.0, 0.0, cd, -sd, 0.0, 0.0],
+                    [0.0, 1.0, sd, cd, 0.0, 0.0],
+                    [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+                    [0.0, 0.0, 0.0, 0.0, 1.0, 0.0],
+                    [0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                ]
+            )
+            g = np.zeros(6)
         qa = self.qa
-        Q[0:2, 0:2] = qa * dt**3 / 3.0 * np.eye(2)
-        Q[0:2, 2:4] = qa * dt**2 / 2.0 * Rm
-        Q[2:4, 0:2] = Q[0:2, 2:4].T
-        Q[2, 2] = Q[3, 3] = qa * dt
-        Q[4, 4] = Q[5, 5] = self.qb * dt
+        q3, q2, q1, qb = qa * dt**3 / 3.0, qa * dt**2 / 2.0, qa * dt, self.qb * dt
+        Q = np.array(
+            [
+                [q3, 0.0, q2 * c, -q2 * s, 0.0, 0.0],
+                [0.0, q3, q2 * s, q2 * c, 0.0, 0.0],
+                [q2 * c, q2 * s, q1, 0.0, 0.0, 0.0],
+                [-q2 * s, q2 * c, 0.0, q1, 0.0, 0.0],
+                [0.0, 0.0, 0.0, 0.0, qb, 0.0],
+                [0.0, 0.0, 0.0, 0.0, 0.0, qb],
+            ]
+        )
         return F, g, Q
 
     def predict(self, dt: float, psi: float, r: float, fx: float, fy: float):

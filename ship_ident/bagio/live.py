@@ -59,9 +59,11 @@ benchmarks/estimator.py).
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import math
 from collections import Counter, deque
+from itertools import islice
 from dataclasses import dataclass
 from typing import List, Optional
 
@@ -92,6 +94,11 @@ NOISE_N_PRIOR = 50
 HEADING_NOISE_PRIOR = math.radians(1.0)  # rad, per sample
 GYRO_NOISE_PRIOR = math.radians(0.3)  # rad/s, per sample
 JUMP_SIGMAS = 6.0  # a heading difference beyond this many sigma is a jump, not noise
+
+
+def _stamp(entry):
+    """Return the stamp of a ``(t, ...)`` entry (the key of the bisections)."""
+    return entry[0]
 
 
 @dataclass
@@ -208,6 +215,7 @@ class LiveEstimator:
         self._seq = 0
         self._t_done = None  # stamp of the last processed event
         self._kf = None
+        self._acc = None  # (F, g): the IMU steps' transition since the last history entry
         self._held = None  # (psi, r, fx, fy) of the last processed IMU sample
         self._hist = []  # filter history: [t, kind, x, P, C, d, grid map]
         self._restart_at = 0  # absolute index of the entry that (re)started it
@@ -368,16 +376,44 @@ class LiveEstimator:
             del self._hist[:-1]
 
     def _predict_to(self, t):
-        """Advance the filter to ``t`` with the held input; the history entry's F, g, Pp."""
+        """
+        Advance the filter to ``t`` with the held input; the next history entry's F, g, Pp.
+
+        F, g: the transition from the last history entry, the IMU steps since it composed (x(t) =
+        F x + g); Pp: the predicted covariance at ``t``.
+        """
         kf = self._kf
         dt = (t - self._t_kf) / NS
         if dt > 0:
             F, g = kf.predict(dt, *self._held)
         else:
             F, g = np.eye(6), np.zeros(6)
+        if self._acc is not None:
+            A, b = self._acc
+            F, g = F @ A, F @ b + g
+            self._acc = None
         Pp = kf.P.copy()
         self._t_kf = t
         return F, g, Pp
+
+    def _step_imu(self, t):
+        """
+        Advance the filter to an IMU sample's stamp without a history entry.
+
+        An IMU sample changes only the held input, so the steps between two entries (fixes, GPS
+        velocities, grid points) are composed into one transition: the RTS gain of a composed
+        step is that of the steps in turn (no measurement between them), and the smoothed values
+        at the entries are the same, for a fifth of the work per fix.
+        """
+        kf = self._kf
+        dt = (t - self._t_kf) / NS
+        if dt > 0:
+            F, g = kf.predict(dt, *self._held)
+            if self._acc is not None:
+                A, b = self._acc
+                F, g = F @ A, F @ b + g
+            self._acc = (F, g)
+        self._t_kf = t
 
     def _record(self, t, kind, F, g, Pp):
         """
@@ -439,9 +475,7 @@ class LiveEstimator:
         else:
             fx = fy = 0.0
         if self._kf is not None:
-            F, g, Pp = self._predict_to(t)
-            self._held = (psi, r, fx, fy)
-            self._record(t, _IMU, F, g, Pp)
+            self._step_imu(t)
         self._held = (psi, r, fx, fy)
         self._imu.append((t, psi, -wz, self.gyro_bias))  # raw r: corrected at publication
 
@@ -502,6 +536,7 @@ class LiveEstimator:
         if self._kf is None:
             self._restart_at = self._hist_base + len(self._hist)
             self._seg_start = self._seg = None
+            self._acc = None
             self._kf = BodyVelocityKF(
                 n - dn,
                 e - de,
@@ -537,13 +572,13 @@ class LiveEstimator:
         dn, de = antenna_velocity_ned(psi, r, s.gps_antenna_x_m, s.gps_antenna_y_m)
         z_n, z_e = v_n - dn, v_e - de
         kf = self._kf
-        before = (kf.x.copy(), kf.P.copy(), self._t_kf)
+        before = (kf.x.copy(), kf.P.copy(), self._t_kf, self._acc)
         F, g, Pp = self._predict_to(t)
         fuse, reason = self._vel_gate.judge(kf.velocity_nis(z_n, z_e, var_n, var_e, psi))
         if reason is not None:  # a rejection, or the note of a forced fusion
             self.rejected[reason] += 1
         if not fuse:  # the filter as if the sample had not come
-            kf.x, kf.P, self._t_kf = before
+            kf.x, kf.P, self._t_kf, self._acc = before
             return
         self.vel_nis.append(kf.update_velocity(z_n, z_e, var_n, var_e, psi))
         self.vel_fused += 1
@@ -616,13 +651,11 @@ class LiveEstimator:
         if gap > s.max_gps_gap_s:
             self.dropped[f'gap of more than {s.max_gps_gap_s:g} s between good GPS fixes'] += 1
             return None
-        ip = inx = None
-        for ti in self._imu_recv:
-            if ti <= t:
-                ip = ti
-            else:
-                inx = ti
-                break
+        # (every stream is strictly increasing in stamp: _accept; searched by bisection)
+        recv = self._imu_recv
+        i = bisect.bisect_right(recv, t)
+        ip = recv[i - 1] if i else None
+        inx = recv[i] if i < len(recv) else None
         if ip == t:
             igap = 0.0
         else:
@@ -630,21 +663,21 @@ class LiveEstimator:
         if igap > s.max_imu_gap_s:
             self.dropped[f'gap of more than {s.max_imu_gap_s:g} s between IMU samples'] += 1
             return None
-        delta = None
-        for tr, d in self._rudders:
-            if tr <= t:
-                delta = (tr, d)
-            else:
-                break
+        i = bisect.bisect_right(self._rudders, t, key=_stamp)
+        delta = self._rudders[i - 1] if i else None
         if delta is None or (t - delta[0]) / NS > s.max_rudder_age_s:
             self.dropped[f'rudder reading older than {s.max_rudder_age_s:g} s'] += 1
             return None
         # heading and yaw rate: window means
+        imu = self._imu
         if self.centred:
             lo, hi = t - self.dt_ns // 2, t + self.dt_ns - self.dt_ns // 2
-            win = [(p, r) for ti, p, r, _ in self._imu if lo <= ti < hi]
+            a = bisect.bisect_left(imu, lo, key=_stamp)
+            b = bisect.bisect_left(imu, hi, key=_stamp)
         else:
-            win = [(p, r) for ti, p, r, _ in self._imu if t - self.dt_ns <= ti <= t]
+            a = bisect.bisect_left(imu, t - self.dt_ns, key=_stamp)
+            b = bisect.bisect_right(imu, t, key=_stamp)
+        win = [(p, r) for _, p, r, _ in islice(imu, a, b)]
         sigma_r = 0.0
         if win:
             psi = sum(p for p, _ in win) / len(win)
@@ -658,12 +691,8 @@ class LiveEstimator:
             psi = before[1] + w * (after[1] - before[1])
             r = before[2] + w * (after[2] - before[2])
         # the bias estimated from the samples up to t + lag exactly (however far the filter ran)
-        bias = 0.0
-        for ti, _, _, b in self._imu:
-            if ti > t_end:
-                break
-            bias = b
-        r -= bias
+        i = bisect.bisect_right(imu, t_end, key=_stamp)
+        r -= imu[i - 1][3] if i else 0.0
         if self.lag_ns > 0:
             x, P = self._smoothed(j, t_end)
         else:

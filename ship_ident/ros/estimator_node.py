@@ -270,6 +270,9 @@ class EstimatorNode(Node):
     # -- outputs --------------------------------------------------------------------------------
 
     def _publish(self, samples, t0):
+        # every state (each after its rudder, which the identifier takes as the state arrives)
+        # before any odometry: a fix that releases two states publishes both at once
+        states = []
         for smp in samples:
             sec, nsec = smp.t_ns // NS, smp.t_ns % NS
             vx, vy, wz = cv.body_frd_to_flu(smp.u, smp.v, smp.r)
@@ -279,6 +282,9 @@ class EstimatorNode(Node):
             state.twist.linear.x, state.twist.linear.y, state.twist.angular.z = vx, vy, wz
             self.pub_rudder.publish(Float64(data=cv.rudder_to_ros(smp.delta)))
             self.pub_state.publish(state)
+            self._latency.append(time.perf_counter() - t0)
+            states.append(state)
+        for smp, state in zip(samples, states):
             odom = Odometry()
             odom.header.stamp = state.header.stamp
             odom.header.frame_id = 'odom'
@@ -291,7 +297,6 @@ class EstimatorNode(Node):
             cov[0], cov[7], cov[35] = smp.sigma_u**2, smp.sigma_v**2, smp.sigma_r**2
             odom.twist.covariance = cov
             self.pub_odom.publish(odom)
-            self._latency.append(time.perf_counter() - t0)
             period = self.params['log_period_s']
             if period > 0 and (self._next_log is None or smp.t_ns >= self._next_log):
                 self._next_log = smp.t_ns + int(period * NS)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from ship_ident.bagio.estimate import NS, batch_estimate, errors_vs_truth
-from ship_ident.bagio.live import LiveEstimator, live_estimate
+from ship_ident.bagio.live import _IMU, LiveEstimator, live_estimate
 from ship_ident.bagio.read import ExtractSettings, read_sensors
 from ship_ident.commands.make_bag import make_bag
 
@@ -101,7 +101,7 @@ def test_fixed_lag_is_the_rts_smoother_over_the_data_up_to_t_plus_lag(log40):
     checked = 0
     for _, kind, args in _items(log):
         (est.imu, est.gps, est.rudder)[kind](*args)
-        if est._grids and checked < 50 and len(est._hist) > 40:
+        if est._grids and checked < 50 and len(est._hist) > 10:
             j = est._grids[0]
             t = est._hist[j - est._hist_base][0]
             t_end = t + est.lag_ns
@@ -115,6 +115,38 @@ def test_fixed_lag_is_the_rts_smoother_over_the_data_up_to_t_plus_lag(log40):
             assert np.allclose(est._smoothed(j, t_end)[0], x, atol=1e-9)
             checked += 1
     assert checked == 50
+
+
+class _EveryImuStep(LiveEstimator):
+    """The estimator with a history entry at every IMU sample (before they were composed)."""
+
+    def _step_imu(self, t):
+        F, g, Pp = self._predict_to(t)
+        self._record(t, _IMU, F, g, Pp)
+
+
+@pytest.mark.parametrize('lag', [0.0, 1.0, 2.0])
+def test_composed_imu_steps_give_the_states_of_step_by_step_entries(log40, lag):
+    """Between two entries the IMU steps are pure predictions: one composed entry smooths alike."""
+    log, _ = log40
+    log.settings = dataclasses.replace(ExtractSettings(), output_lag_s=lag)
+    items = [(k, a) for _, k, a in _items(log)]
+    ref_est, est = _EveryImuStep(log.settings), LiveEstimator(log.settings)
+    entries = {}
+    for name, e in (('ref', ref_est), ('got', est)):
+
+        def counted(*a, _record=e._record, _name=name):
+            entries[_name] = entries.get(_name, 0) + 1
+            return _record(*a)
+
+        e._record = counted
+    ref, got = _feed(ref_est, items), _feed(est, items)
+    assert len(got) > 350 and [s.t_ns for s in got] == [s.t_ns for s in ref]
+    cols = ('u', 'v', 'r', 'psi', 'x', 'y', 'delta', 'sigma_u', 'sigma_v')
+    a = np.array([[getattr(s, c) for c in cols] for s in got])
+    b = np.array([[getattr(s, c) for c in cols] for s in ref])
+    assert np.allclose(a, b, rtol=0, atol=1e-9)
+    assert entries['got'] < entries['ref'] / 3  # fixes and grid points (15 Hz) against 65 Hz
 
 
 def test_lag_improves_on_the_forward_filter(log40):
