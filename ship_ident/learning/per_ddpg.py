@@ -141,6 +141,9 @@ class Hyperparameters:
     # reward (Eq. 8) summed over a rollout of this many steps of the
     # actor's own predictions, fed the measured rudder
     rollout_fraction: float = 0.3  # share of the budget (time or steps) spent on that objective
+    bc_alpha: Optional[float] = None  # > 0: the actor's loss is TD3+BC's (Fujimoto & Gu 2021,
+    # Eq. 3): -alpha Q(s, mu(s)) / mean|Q| + mean (mu(s) - g)^2, g the target code (the action of
+    # reward 0); their alpha = 2.5. None: the policy gradient alone (Eq. 12)
     num_threads: Optional[int] = (
         1  # torch threads while training (None: leave as the caller set it)
     )
@@ -169,6 +172,8 @@ OURS = dataclasses.replace(
     holdout_fraction=0.15,  # measured data: select and shrink on the latest 15 % of each run
     select_steps=50,  # 5 s at 10 Hz: a controller's horizon, not one step alone
     shrink=True,
+    bc_alpha=0.1,  # TD3+BC's actor loss, mostly the regression: measured on KVLCC2, the USV
+    # bags and the Mariner (docs/learner.md "The actor's regression term")
 )
 
 
@@ -303,6 +308,15 @@ class PerDdpg(Method):
         if not (0.0 <= hp.rollout_fraction <= 1.0):
             raise MethodError(
                 f'{self.name}: rollout_fraction must be in [0, 1], got {hp.rollout_fraction!r}'
+            )
+        if hp.bc_alpha is not None and not (
+            isinstance(hp.bc_alpha, (int, float))
+            and not isinstance(hp.bc_alpha, bool)
+            and math.isfinite(hp.bc_alpha)
+            and hp.bc_alpha >= 0
+        ):
+            raise MethodError(
+                f'{self.name}: bc_alpha must be None or a number >= 0, got {hp.bc_alpha!r}'
             )
         if hp.rollout_steps and hp.parameterisation == 'absolute':
             raise MethodError(f'{self.name}: rollout_steps needs a residual parameterisation')
@@ -529,6 +543,10 @@ class PerDdpg(Method):
         # actor: deterministic policy gradient (Eq. 12) through the updated critic
         q_pi = self.critic(s, c_pi)
         actor_loss = -(torch.mean(w_t * q_pi) if hp.actor_is_weights else q_pi.mean())
+        if hp.bc_alpha is not None:  # TD3+BC: the policy gradient scaled, plus the regression
+            lam = hp.bc_alpha / max(float(q_pi.detach().abs().mean()), 1e-6)
+            g_t = torch.from_numpy(g.astype(np.float32))
+            actor_loss = lam * actor_loss + torch.mean((c_pi - g_t) ** 2)
         grads = torch.autograd.grad(actor_loss, nets['actor_params'])
         for p, gr in zip(nets['actor_params'], grads):
             p.grad = gr
