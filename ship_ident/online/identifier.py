@@ -62,7 +62,7 @@ class OnlineConfig:
     trainer_between_states: bool = True  # the worker's updates fall between states (StateGate)
     sync_period_s: float = 1.0
     update_burst: int = 4
-    best_margin: float = 0.1
+    best_margin: float = 0.02  # relative RMSE: about 0.02 of skill at the skills of a real stream
     best_patience: int = 5
     shrink_to_persistence: bool = (
         True  # publish s + lambda (f(s) - s), lambda per DOF from the window
