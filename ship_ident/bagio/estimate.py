@@ -221,7 +221,9 @@ class BodyVelocityKF:
                     [0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
                 ]
             )
-            g = np.array([h * (c * fx - s * fy), h * (s * fx + c * fy), dt * fx, dt * fy, 0.0, 0.0])
+            g = np.array(
+                [h * (c * fx - s * fy), h * (s * fx + c * fy), dt * fx, dt * fy, 0.0, 0.0]
+            )
         else:
             F = np.array(
                 [
