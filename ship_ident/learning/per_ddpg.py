@@ -141,6 +141,8 @@ class Hyperparameters:
     # reward (Eq. 8) summed over a rollout of this many steps of the
     # actor's own predictions, fed the measured rudder
     rollout_fraction: float = 0.3  # share of the budget (time or steps) spent on that objective
+    max_epochs: Optional[float] = None  # fit(): stop (and end the schedules) after this many
+    # passes over the training transitions (updates x batch / transitions), whatever the budget
     bc_alpha: Optional[float] = None  # > 0: the actor's loss is TD3+BC's (Fujimoto & Gu 2021,
     # Eq. 3): -alpha Q(s, mu(s)) / mean|Q| + mean (mu(s) - g)^2, g the target code (the action of
     # reward 0); their alpha = 2.5. None: the policy gradient alone (Eq. 12)
@@ -172,6 +174,8 @@ OURS = dataclasses.replace(
     holdout_fraction=0.15,  # measured data: select and shrink on the latest 15 % of each run
     select_steps=50,  # 5 s at 10 Hz: a controller's horizon, not one step alone
     shrink=True,
+    max_epochs=600.0,  # the sample bags' one-step skill fell 0.60 -> -0.58 from 60 s to 20 min
+    # without it (docs/learner.md "The actor's regression term"); the Mariner's 120 s is ~620
     bc_alpha=0.1,  # TD3+BC's actor loss, mostly the regression: measured on KVLCC2, the USV
     # bags and the Mariner (docs/learner.md "The actor's regression term")
 )
@@ -308,6 +312,15 @@ class PerDdpg(Method):
         if not (0.0 <= hp.rollout_fraction <= 1.0):
             raise MethodError(
                 f'{self.name}: rollout_fraction must be in [0, 1], got {hp.rollout_fraction!r}'
+            )
+        if hp.max_epochs is not None and not (
+            isinstance(hp.max_epochs, (int, float))
+            and not isinstance(hp.max_epochs, bool)
+            and math.isfinite(hp.max_epochs)
+            and hp.max_epochs > 0
+        ):
+            raise MethodError(
+                f'{self.name}: max_epochs must be None or a number > 0, got {hp.max_epochs!r}'
             )
         if hp.bc_alpha is not None and not (
             isinstance(hp.bc_alpha, (int, float))
@@ -753,16 +766,27 @@ class PerDdpg(Method):
 
             step0 = self.steps  # a second fit() continues the networks with a fresh schedule
 
+            # the epoch cap in updates: a long budget then gives what the cap gives
+            cap = (
+                max(1, int(math.ceil(hp.max_epochs * S.shape[0] / hp.batch_size)))
+                if hp.max_epochs
+                else None
+            )
+
             def fraction():
                 f = 0.0
                 if budget_s is not None:
                     f = max(f, (time.perf_counter() - t0) / budget_s)
                 if n_steps is not None:
                     f = max(f, (self.steps - step0) / int(n_steps))
+                if cap is not None:
+                    f = max(f, (self.steps - step0) / cap)
                 return min(f, 1.0)
 
             def done():
                 if n_steps is not None and self.steps - step0 >= int(n_steps):
+                    return True
+                if cap is not None and self.steps - step0 >= cap:
                     return True
                 return budget_s is not None and time.perf_counter() - t0 >= budget_s
 
