@@ -730,10 +730,11 @@ class PerDdpg(Method):
         """
         Train on transitions for ``budget_s`` seconds or ``n_steps`` updates, whichever ends first.
 
-        Without either, the ``budget_s`` hyperparameter applies. ``val = (S_val, S_next_val)`` is
-        only evaluated (RMSE in training-MaxAbs units, logged), never trained on. The
-        learning-rate, beta and noise schedules run over the budget: by elapsed time, or by steps
-        when ``n_steps`` is given.
+        Without either, the ``budget_s`` hyperparameter applies; the ``max_epochs`` hyperparameter
+        (passes over the training transitions) ends it earlier when reached first. ``val =
+        (S_val, S_next_val)`` is only evaluated (RMSE in training-MaxAbs units, logged), never
+        trained on. The learning-rate, beta and noise schedules run over the budget: by elapsed
+        time, by steps when ``n_steps`` is given, or by the epoch cap, whichever is furthest.
         """
         hp = self.hp
         S, S_next = self._check_pairs(S, S_next)
