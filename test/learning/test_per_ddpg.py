@@ -232,6 +232,39 @@ def test_deterministic_under_a_seed():
     assert not np.array_equal(preds[0], m.predict(S))
 
 
+def test_epoch_cap_ends_a_long_fit_and_its_schedules():
+    S, Sn = linear_system(401)
+    m = make_method('per-ddpg', seed=0, max_epochs=2.0)
+    logs = []
+    info = m.fit(S, Sn, n_steps=100_000, callback=logs.append)
+    n_train = S.shape[0] - info['held_out']
+    assert info['steps'] == int(np.ceil(2.0 * n_train / m.hp.batch_size))
+    # the schedules ran over the cap: the same as asking for that many updates without it
+    ref, ref_logs = make_method('per-ddpg', seed=0, max_epochs=None), []
+    assert ref.fit(S, Sn, n_steps=info['steps'], callback=ref_logs.append)['steps'] == info['steps']
+    assert logs[-1]['lr_actor'] == pytest.approx(ref_logs[-1]['lr_actor'], rel=1e-12)
+    assert np.array_equal(m.predict(S), ref.predict(S))
+
+
+def test_regression_term_is_in_the_actor_step():
+    S, Sn = linear_system(500)
+    preds = {}
+    for alpha in (None, 0.1):
+        m = make_method('per-ddpg', seed=5, bc_alpha=alpha)
+        m.fit(S, Sn, n_steps=30)
+        preds[alpha] = m.predict(S)
+    assert not np.array_equal(preds[None], preds[0.1])
+    assert FAITHFUL.bc_alpha is None and FAITHFUL.max_epochs is None
+
+
+@pytest.mark.parametrize(
+    'bad', [{'max_epochs': 0}, {'max_epochs': float('nan')}, {'bc_alpha': -1.0}, {'bc_alpha': 'x'}]
+)
+def test_bad_cap_or_regression_weight_is_refused(bad):
+    with pytest.raises(MethodError, match=next(iter(bad))):
+        make_method('per-ddpg', **bad)
+
+
 def test_online_warmup_freezes_the_scaler():
     S, Sn = linear_system(901)
     m = make_method('per-ddpg', seed=0, warmup=200)
