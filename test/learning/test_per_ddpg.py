@@ -241,7 +241,8 @@ def test_epoch_cap_ends_a_long_fit_and_its_schedules():
     assert info['steps'] == int(np.ceil(2.0 * n_train / m.hp.batch_size))
     # the schedules ran over the cap: the same as asking for that many updates without it
     ref, ref_logs = make_method('per-ddpg', seed=0, max_epochs=None), []
-    assert ref.fit(S, Sn, n_steps=info['steps'], callback=ref_logs.append)['steps'] == info['steps']
+    ref_info = ref.fit(S, Sn, n_steps=info['steps'], callback=ref_logs.append)
+    assert ref_info['steps'] == info['steps']
     assert logs[-1]['lr_actor'] == pytest.approx(ref_logs[-1]['lr_actor'], rel=1e-12)
     assert np.array_equal(m.predict(S), ref.predict(S))
 
