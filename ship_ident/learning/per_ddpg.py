@@ -313,24 +313,18 @@ class PerDdpg(Method):
             raise MethodError(
                 f'{self.name}: rollout_fraction must be in [0, 1], got {hp.rollout_fraction!r}'
             )
-        if hp.max_epochs is not None and not (
-            isinstance(hp.max_epochs, (int, float))
-            and not isinstance(hp.max_epochs, bool)
-            and math.isfinite(hp.max_epochs)
-            and hp.max_epochs > 0
-        ):
-            raise MethodError(
-                f'{self.name}: max_epochs must be None or a number > 0, got {hp.max_epochs!r}'
-            )
-        if hp.bc_alpha is not None and not (
-            isinstance(hp.bc_alpha, (int, float))
-            and not isinstance(hp.bc_alpha, bool)
-            and math.isfinite(hp.bc_alpha)
-            and hp.bc_alpha >= 0
-        ):
-            raise MethodError(
-                f'{self.name}: bc_alpha must be None or a number >= 0, got {hp.bc_alpha!r}'
-            )
+        for k, zero_ok in (('max_epochs', False), ('bc_alpha', True)):  # None: off
+            v = getattr(hp, k)
+            if v is not None and not (
+                isinstance(v, (int, float))
+                and not isinstance(v, bool)
+                and math.isfinite(v)
+                and (v >= 0 if zero_ok else v > 0)
+            ):
+                raise MethodError(
+                    f'{self.name}: {k} must be None or a number {">=" if zero_ok else ">"} 0, '
+                    f'got {v!r}'
+                )
         if hp.rollout_steps and hp.parameterisation == 'absolute':
             raise MethodError(f'{self.name}: rollout_steps needs a residual parameterisation')
         positive = (
