@@ -382,28 +382,19 @@ class LiveEstimator:
         F, g: the transition from the last history entry, the IMU steps since it composed (x(t) =
         F x + g); Pp: the predicted covariance at ``t``.
         """
-        kf = self._kf
-        dt = (t - self._t_kf) / NS
-        if dt > 0:
-            F, g = kf.predict(dt, *self._held)
-        else:
-            F, g = np.eye(6), np.zeros(6)
-        if self._acc is not None:
-            A, b = self._acc
-            F, g = F @ A, F @ b + g
-            self._acc = None
-        Pp = kf.P.copy()
-        self._t_kf = t
-        return F, g, Pp
+        self._step_imu(t)
+        F, g = self._acc if self._acc is not None else (np.eye(6), np.zeros(6))
+        self._acc = None
+        return F, g, self._kf.P.copy()
 
     def _step_imu(self, t):
         """
-        Advance the filter to an IMU sample's stamp without a history entry.
+        Advance the filter to ``t`` (an IMU sample's stamp) without a history entry.
 
         An IMU sample changes only the held input, so the steps between two entries (fixes, GPS
-        velocities, grid points) are composed into one transition: the RTS gain of a composed
-        step is that of the steps in turn (no measurement between them), and the smoothed values
-        at the entries are the same, for a fifth of the work per fix.
+        velocities, grid points) are composed into one transition (``_acc``): the RTS gain of a
+        composed step is that of the steps in turn (no measurement between them), and the
+        smoothed values at the entries are the same, for a fifth of the work per fix.
         """
         kf = self._kf
         dt = (t - self._t_kf) / NS

@@ -120,6 +120,12 @@ def test_fixed_lag_is_the_rts_smoother_over_the_data_up_to_t_plus_lag(log40):
 class _EveryImuStep(LiveEstimator):
     """The estimator with a history entry at every IMU sample (before they were composed)."""
 
+    def _predict_to(self, t):  # one step from the last entry, as every IMU sample is one
+        dt = (t - self._t_kf) / NS
+        F, g = self._kf.predict(dt, *self._held) if dt > 0 else (np.eye(6), np.zeros(6))
+        self._t_kf = t
+        return F, g, self._kf.P.copy()
+
     def _step_imu(self, t):
         F, g, Pp = self._predict_to(t)
         self._record(t, _IMU, F, g, Pp)
