@@ -791,15 +791,19 @@ def test_sigkill_at_random_moments_and_during_saves(ros_executable, colcon_insta
                 30,
             ), node.text()[-3000:]
         assert killed_in_save >= 1, 'never caught a save in progress'
-        # the last restart predicts at once, as well as a trained model does (judged over 250
-        # transitions of the restarted node's window: over 50 the skill moved with the zigzag's
-        # phase, 0.85 once under CI)
+        # the last restart predicts at once: a published prediction for every state it received
+        # (a fresh RLS publishes nothing before its first min_samples = 70 transitions), and well
+        # (window skill over persistence; 250+ transitions). Not > 0.9: the one-step skill moves
+        # with the zigzag's phase the window covers (0.88-0.92 here and in CI late in the run,
+        # where persistence's error is a quarter of that at the start; 0.95 for a fresh node's
+        # first 300 transitions), not with the resumption.
         rec = _observe(
             tmp_path, 'after_kills', ['published>300', 'rls.n>250'], timeout=60, domain=dom
         )
         assert rec['ok'], rec.get('diagnostics', [])[-1:]
         d = rec['diagnostics'][-1]
-        assert float(d.get('rls.skill', 'nan')) > 0.9 and d['agent_status'] in (
+        assert int(d['published']) >= int(d['states']) - 1, d
+        assert float(d.get('rls.skill', 'nan')) > 0.75 and d['agent_status'] in (
             'resumed',
             'training',
         ), d

@@ -51,7 +51,7 @@ def main():
         for _ in range(100):
             rclpy.spin_once(node, timeout_sec=0.0)
     finally:
-        finish(node, args.out, node.rec)
+        finish(node, args.out, node.rec, status=0 if complete else 1)
     if not complete:
         print(
             'observer: timed out: ' + ', '.join(f'{k} {len(node.rec[k])}' for k in node.rec),

@@ -10,6 +10,7 @@ and exits 0 (1 on timeout). A process of its own, so that the pytest process nev
 """
 
 import argparse
+import faulthandler
 import sys
 import time
 
@@ -64,6 +65,8 @@ def main():
     ap.add_argument('--count', type=int, required=True)
     ap.add_argument('--timeout', type=float, default=30.0)
     args = ap.parse_args()
+    # should the spin hang past its timeout and the drain: every thread's stack, then exit 1
+    faulthandler.dump_traceback_later(args.timeout + 25.0, exit=True)
     rclpy.init()
     node = Observer()
     complete = False
@@ -83,7 +86,11 @@ def main():
             if n != last:
                 last, quiet_until = n, time.monotonic() + 0.5
     finally:
-        finish(node, args.out, node.rec)
+        faulthandler.cancel_dump_traceback_later()
+        finish(node, args.out, node.rec, status=0 if complete else 1)
+    if not complete:
+        counts = {k: len(v) for k, v in node.rec.items()}
+        print(f'timed out after {args.timeout:g} s waiting for {args.count} of each: {counts}')
     return 0 if complete else 1
 
 

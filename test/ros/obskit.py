@@ -7,7 +7,11 @@ environment (the process that starts them passes the loopback-only settings and 
 ``ros_testing.ros_env``, or a benchmark's own).
 """
 
+import faulthandler
 import json
+import os
+import sys
+import threading
 import time
 
 import rclpy
@@ -110,12 +114,35 @@ def spin_until(node, done, timeout_s, period_s=0.05):
     return False
 
 
-def finish(node, out_path, data):
-    """Write ``data`` as JSON to ``out_path``, then destroy ``node`` and shut rclpy down."""
+def finish(node, out_path, data, status=3, teardown_timeout_s=15.0):
+    """
+    Write ``data`` as JSON to ``out_path``, then destroy ``node`` and shut rclpy down.
+
+    What was observed is on disk before the DDS teardown. Should the teardown hang (once in a
+    loaded CI run an observer was still alive 50 s after it should have ended), a watchdog prints
+    every thread's stack and ends the process after ``teardown_timeout_s`` with ``status``, the
+    exit status the caller is about to return (3 if not given): the observer is a test's tool,
+    its own teardown is not what a test checks.
+    """
     with open(out_path, 'w') as f:
         json.dump(data, f)
+
+    def hung():
+        print(
+            f'observer: DDS teardown still running after {teardown_timeout_s:g} s; '
+            'exiting without it. Stacks:',
+            file=sys.stderr,
+            flush=True,
+        )
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        os._exit(status)
+
+    watchdog = threading.Timer(teardown_timeout_s, hung)
+    watchdog.daemon = True
+    watchdog.start()
     node.destroy_node()
     rclpy.try_shutdown()
+    watchdog.cancel()
 
 
 def service_caller(node, timeout_s):

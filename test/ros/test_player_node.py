@@ -28,6 +28,9 @@ T0_NS = 1_700_000_000 * NS
 
 def _play(ros_executable, install, tmp_path, bag, count, params=None, timeout=40.0):
     out = tmp_path / 'observed.json'
+    # the observer's output goes to a file, not a pipe nobody reads while the player runs (a
+    # full pipe would block the observer)
+    obs_log = open(tmp_path / 'observer.log', 'w')
     obs = subprocess.Popen(
         [
             sys.executable,
@@ -40,8 +43,8 @@ def _play(ros_executable, install, tmp_path, bag, count, params=None, timeout=40
         ],
         cwd=tmp_path,
         env=ros_env(),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stdout=obs_log,
+        stderr=subprocess.STDOUT,
         text=True,
     )
     args = [
@@ -50,7 +53,8 @@ def _play(ros_executable, install, tmp_path, bag, count, params=None, timeout=40
         '-p',
         f'bag_path:={bag}',
         '-p',
-        'wait_for_subscribers_s:=20.0',
+        # the observer's start-up and discovery take seconds on a loaded machine
+        'wait_for_subscribers_s:=45.0',
         '-p',
         'log_period_s:=0.0',
     ]
@@ -63,15 +67,22 @@ def _play(ros_executable, install, tmp_path, bag, count, params=None, timeout=40
             env=installed_env(install),
             capture_output=True,
             text=True,
-            timeout=timeout + 20,
+            timeout=timeout + 60,
         )
-        o_out, o_err = obs.communicate(timeout=timeout + 10)
+        try:
+            # the observer stops by itself: its --timeout, then at most 10 s of draining, plus its
+            # start-up (seconds on a loaded machine)
+            obs.wait(timeout=timeout + 40)
+        except subprocess.TimeoutExpired:
+            pass
     finally:
         if obs.poll() is None:
             obs.kill()
-            obs.communicate()
+            obs.wait()
+        obs_log.close()
+    o_text = (tmp_path / 'observer.log').read_text()
     assert pl.returncode == 0, pl.stdout + pl.stderr
-    assert obs.returncode == 0, o_out + o_err + pl.stderr
+    assert obs.returncode == 0, f'observer exit {obs.returncode}: {o_text}\n{pl.stderr}'
     return pl, json.loads(out.read_text())
 
 
