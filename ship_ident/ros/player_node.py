@@ -25,8 +25,9 @@ topics (``/gps/fix``,
 ``/imu/data``, ...)
 =====================  ========================  ================================================
 
-The three ``ship/*`` topics are exactly the simulator's (types, frames, QoS reliable keep-last 100,
-REP 103 conversions from :mod:`ship_ident.ros.conversions`, per sample the order ``/clock``,
+The three ``ship/*`` topics are exactly the simulator's (types, frames, QoS reliable (keep-last
+1000 here, so that ``rate: 0`` can run ahead of the acknowledgements; the simulator's 100), REP
+103 conversions from :mod:`ship_ident.ros.conversions`, per sample the order ``/clock``,
 ``ship/rudder``, ``ship/state``, ``ship/odom``), so the identifier cannot tell the two apart. One
 estimated sample is published per grid point (``rate_hz``), stamped with its grid time on the bag's
 clock (``time_origin: bag``) or with the CSV's ``t`` (``time_origin: zero``, the simulator's
@@ -45,8 +46,11 @@ what the ``estimator`` node publishes when the same messages reach it (``ros2 ba
 Timing. Event k (a raw message at its log time, a sample at its grid time) is due at wall time
 ``start + (t_k - t_first) / rate``; a steady timer (at most every 2 ms) publishes what is due.
 ``rate: 0`` replays as fast as the consumer keeps up: it waits for a subscriber on ``ship/state``,
-publishes at most ``max_samples_per_s`` samples per wall second, and every 20 samples waits (at
-most 1 s) until the reliable subscribers have acknowledged them. ``start_offset_s`` skips the
+publishes at most ``max_samples_per_s`` samples per wall second, and keeps at most 400 samples
+unacknowledged by the reliable subscribers (checked every 20 samples; when 400 are out it waits,
+at most 1 s, for the acknowledgements, which Fast DDS sends on its writers' heartbeats, about once
+a second: about 200 samples a second with a 100 Hz IMU republished, where a wait every 20
+samples gave 20). ``start_offset_s`` skips the
 first seconds of the bag; ``loop`` replays it again and again, each pass shifted in time by the
 bag's length plus 1 s (rounded up to whole grid intervals), so that stamps and /clock keep
 increasing and the samples stay on the grid (the 1 s is a gap no transition bridges). Without
@@ -94,7 +98,16 @@ _MIN_TIMER_PERIOD_S = 0.002
 _MAX_LAG_S = 1.0
 _ACK_TIMEOUT_S = 2.0
 _MAX_CALLBACK_S = 0.05  # one pacing callback publishes for at most about this long (wall)
-_FAST_ACK_EVERY = 20
+# rate 0 flow control: at most _ACK_WINDOW samples published and not yet acknowledged by every
+# reliable subscriber (checked without blocking every _ACK_CHECK_EVERY samples; blocking, at most
+# 1 s, once the window is full). Fast DDS acknowledges on its writers' heartbeats, which come about
+# once a second unless piggybacked, so a blocking wait every 20 samples (as before) paced rate 0 at
+# about 20 samples per second. The histories are deep enough to hold a full window: the samples'
+# _SAMPLE_DEPTH, the raw topics' _RAW_DEPTH (a 100 Hz IMU sends 10 messages per 10 Hz sample).
+_ACK_CHECK_EVERY = 20
+_ACK_WINDOW = 400
+_SAMPLE_DEPTH = 1000
+_RAW_DEPTH = 10000
 _LOOP_GAP_NS = NS
 
 
@@ -234,7 +247,14 @@ class PlayerNode(Node):
         )
 
         qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE
+            history=HistoryPolicy.KEEP_LAST,
+            depth=_SAMPLE_DEPTH,
+            reliability=ReliabilityPolicy.RELIABLE,
+        )
+        raw_qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=_RAW_DEPTH,
+            reliability=ReliabilityPolicy.RELIABLE,
         )
         self.pub_state = self.create_publisher(TwistStamped, 'ship/state', qos)
         self.pub_rudder = self.create_publisher(Float64, 'ship/rudder', qos)
@@ -247,7 +267,7 @@ class PlayerNode(Node):
         self.pub_raw = {}
         if p['republish_raw']:
             for topic, msgtype in self.raw_types.items():
-                self.pub_raw[topic] = self.create_publisher(_msg_class(msgtype), topic, qos)
+                self.pub_raw[topic] = self.create_publisher(_msg_class(msgtype), topic, raw_qos)
 
         self.finished = Future()
         self.published_samples = 0
@@ -459,9 +479,12 @@ class PlayerNode(Node):
             if budget is not None and kind == 1:
                 if sent >= budget:
                     break
-                if self._since_ack >= _FAST_ACK_EVERY:
-                    self._wait_acks(1.0)
-                    self._since_ack = 0
+                if self._since_ack and self._since_ack % _ACK_CHECK_EVERY == 0:
+                    if self._since_ack >= _ACK_WINDOW:
+                        self._wait_acks(1.0)
+                        self._since_ack = 0
+                    elif self._wait_acks(0.0):
+                        self._since_ack = 0
             self._publish_event(t, self._pop())
             if kind == 1:
                 sent += 1
