@@ -15,6 +15,7 @@ player:
     time_origin: bag                    # stamps: 'bag' = the bag's clock; 'zero' = seconds from the bag's first whole second (the CSV's t, the simulator's convention) (bag | zero)
     wait_for_subscribers_s: 0.0         # before the first message, wait up to this many wall seconds for a subscriber on every ship/* topic (0 = start at once) [0, 3600]
     max_samples_per_s: 500.0            # rate 0 only: at most this many estimated samples per wall second [1, 100000]
+    max_unacked_samples: 400            # rate 0 only: at most this many samples published and not yet acknowledged by every reliable subscriber; then wait (at most 1 s) for the acknowledgements (20 = a wait every 20 samples, the flow control before 2026-12-17) [20, 900]
     log_period_s: 10.0                  # bag seconds between log lines (0 = quiet) [0, 1e+07]
     gps_topic: '/gps/fix'               # extract: GPS topic (sensor_msgs/NavSatFix)
     imu_topic: '/imu/data'              # extract: IMU topic (sensor_msgs/Imu: orientation of the FLU body in ENU, REP 145)

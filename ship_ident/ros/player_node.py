@@ -46,12 +46,12 @@ what the ``estimator`` node publishes when the same messages reach it (``ros2 ba
 Timing. Event k (a raw message at its log time, a sample at its grid time) is due at wall time
 ``start + (t_k - t_first) / rate``; a steady timer (at most every 2 ms) publishes what is due.
 ``rate: 0`` replays as fast as the consumer keeps up: it waits for a subscriber on ``ship/state``,
-publishes at most ``max_samples_per_s`` samples per wall second, and keeps at most 400 samples
-unacknowledged by the reliable subscribers (checked every 20 samples; when 400 are out it waits,
-at most 1 s, for the acknowledgements, which Fast DDS sends on its writers' heartbeats, about once
-a second: about 200 samples a second with a 100 Hz IMU republished, where a wait every 20
-samples gave 20). ``start_offset_s`` skips the
-first seconds of the bag; ``loop`` replays it again and again, each pass shifted in time by the
+publishes at most ``max_samples_per_s`` samples per wall second, and keeps at most
+``max_unacked_samples`` (400) unacknowledged by the reliable subscribers (checked every 20
+samples; when that many are out it waits, at most 1 s, for the acknowledgements, which Fast DDS
+sends on its writers' heartbeats, about once a second: about 200 samples a second with a 100 Hz IMU
+republished, where a wait every 20 samples gave 20). ``start_offset_s`` skips the first seconds of
+the bag; ``loop`` replays it again and again, each pass shifted in time by the
 bag's length plus 1 s (rounded up to whole grid intervals), so that stamps and /clock keep
 increasing and the samples stay on the grid (the 1 s is a gap no transition bridges). Without
 ``loop`` the node exits with status 0 after the last message (having waited at most 2 s for
@@ -98,14 +98,13 @@ _MIN_TIMER_PERIOD_S = 0.002
 _MAX_LAG_S = 1.0
 _ACK_TIMEOUT_S = 2.0
 _MAX_CALLBACK_S = 0.05  # one pacing callback publishes for at most about this long (wall)
-# rate 0 flow control: at most _ACK_WINDOW samples published and not yet acknowledged by every
+# rate 0 flow control: at most max_unacked_samples published and not yet acknowledged by every
 # reliable subscriber (checked without blocking every _ACK_CHECK_EVERY samples; blocking, at most
 # 1 s, once the window is full). Fast DDS acknowledges on its writers' heartbeats, which come about
 # once a second unless piggybacked, so a blocking wait every 20 samples (as before) paced rate 0 at
 # about 20 samples per second. The histories are deep enough to hold a full window: the samples'
 # _SAMPLE_DEPTH, the raw topics' _RAW_DEPTH (a 100 Hz IMU sends 10 messages per 10 Hz sample).
 _ACK_CHECK_EVERY = 20
-_ACK_WINDOW = 400
 _SAMPLE_DEPTH = 1000
 _RAW_DEPTH = 10000
 _LOOP_GAP_NS = NS
@@ -179,6 +178,14 @@ PARAMETERS = (
         500.0,
         'rate 0 only: at most this many estimated samples per ' 'wall second',
         range=(1.0, 100000.0),
+    ),
+    params.ParamSpec(
+        'max_unacked_samples',
+        400,
+        'rate 0 only: at most this many samples published and not yet acknowledged by every '
+        'reliable subscriber; then wait (at most 1 s) for the acknowledgements (20 = a wait every '
+        '20 samples, the flow control before 2026-12-17)',
+        range=(20, 900),
     ),
     params.ParamSpec(
         'log_period_s', 10.0, 'bag seconds between log lines (0 = quiet)', range=(0.0, 1.0e7)
@@ -480,7 +487,7 @@ class PlayerNode(Node):
                 if sent >= budget:
                     break
                 if self._since_ack and self._since_ack % _ACK_CHECK_EVERY == 0:
-                    if self._since_ack >= _ACK_WINDOW:
+                    if self._since_ack >= self.params['max_unacked_samples']:
                         self._wait_acks(1.0)
                         self._since_ack = 0
                     elif self._wait_acks(0.0):
