@@ -49,7 +49,7 @@ Timing. Event k (a raw message at its log time, a sample at its grid time) is du
 publishes at most ``max_samples_per_s`` samples per wall second, and keeps at most
 ``max_unacked_samples`` (400) unacknowledged by the reliable subscribers (checked every 20
 samples; when that many are out it waits, at most 1 s, for the acknowledgements, which Fast DDS
-sends on its writers' heartbeats, about once a second: about 200 samples a second with a 100 Hz IMU
+sends on its writers' heartbeats, about once a second: about 300 samples a second with a 100 Hz IMU
 republished, where a wait every 20 samples gave 20). ``start_offset_s`` skips the first seconds of
 the bag; ``loop`` replays it again and again, each pass shifted in time by the
 bag's length plus 1 s (rounded up to whole grid intervals), so that stamps and /clock keep
