@@ -69,28 +69,22 @@ def replay_once(bag, window, counts_sent, velocity_topic):
     node.create_subscription(
         TwistWithCovarianceStamped, velocity_topic, counter('gps_velocity'), qos
     )
+    params = {
+        'bag_path': bag,
+        'rate': 0.0,
+        'causal': 'true',
+        'republish_raw': 'true',
+        'gps_velocity_topic': velocity_topic,
+        'wait_for_subscribers_s': 30.0,
+        'log_period_s': 0.0,
+        'max_unacked_samples': window,
+    }
     cmd = [
         sys.executable,
         '-c',
         'import sys; from ship_ident.ros.player_node import main; sys.exit(main())',
         '--ros-args',
-        '-p',
-        f'bag_path:={bag}',
-        '-p',
-        'rate:=0.0',
-        '-p',
-        'causal:=true',
-        '-p',
-        'republish_raw:=true',
-        '-p',
-        f'gps_velocity_topic:={velocity_topic}',
-        '-p',
-        'wait_for_subscribers_s:=30.0',
-        '-p',
-        'log_period_s:=0.0',
-        '-p',
-        f'max_unacked_samples:={window}',
-    ]
+    ] + [a for k, v in params.items() for a in ('-p', f'{k}:={v}')]
     with tempfile.TemporaryFile('w+') as log:
         proc = subprocess.Popen(cmd, env=ros_env(), cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
         try:
