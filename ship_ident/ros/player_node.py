@@ -486,11 +486,11 @@ class PlayerNode(Node):
             if budget is not None and kind == 1:
                 if sent >= budget:
                     break
-                if self._since_ack and self._since_ack % _ACK_CHECK_EVERY == 0:
-                    if self._since_ack >= self.params['max_unacked_samples']:
-                        self._wait_acks(1.0)
-                        self._since_ack = 0
-                    elif self._wait_acks(0.0):
+                if self._since_ack >= self.params['max_unacked_samples']:
+                    self._wait_acks(1.0)
+                    self._since_ack = 0
+                elif self._since_ack and self._since_ack % _ACK_CHECK_EVERY == 0:
+                    if self._wait_acks(0.0):
                         self._since_ack = 0
             self._publish_event(t, self._pop())
             if kind == 1:
