@@ -778,12 +778,8 @@ class PerDdpg(Method):
                     f = max(f, (self.steps - step0) / cap)
                 return min(f, 1.0)
 
-            def done():
-                if n_steps is not None and self.steps - step0 >= int(n_steps):
-                    return True
-                if cap is not None and self.steps - step0 >= cap:
-                    return True
-                return budget_s is not None and time.perf_counter() - t0 >= budget_s
+            def done():  # the budget, the steps or the cap used up
+                return fraction() >= 1.0
 
             def maybe_log(force=False, select=True):
                 now = time.perf_counter() - t0

@@ -253,15 +253,11 @@ class PlayerNode(Node):
             f'{", looping" if p["loop"] else ""} (loaded in {time.monotonic() - t_load:.2f} s)'
         )
 
-        qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=_SAMPLE_DEPTH,
-            reliability=ReliabilityPolicy.RELIABLE,
-        )
-        raw_qos = QoSProfile(
-            history=HistoryPolicy.KEEP_LAST,
-            depth=_RAW_DEPTH,
-            reliability=ReliabilityPolicy.RELIABLE,
+        qos, raw_qos = (
+            QoSProfile(
+                history=HistoryPolicy.KEEP_LAST, depth=d, reliability=ReliabilityPolicy.RELIABLE
+            )
+            for d in (_SAMPLE_DEPTH, _RAW_DEPTH)
         )
         self.pub_state = self.create_publisher(TwistStamped, 'ship/state', qos)
         self.pub_rudder = self.create_publisher(Float64, 'ship/rudder', qos)

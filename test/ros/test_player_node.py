@@ -28,25 +28,6 @@ T0_NS = 1_700_000_000 * NS
 
 def _play(ros_executable, install, tmp_path, bag, count, params=None, timeout=40.0):
     out = tmp_path / 'observed.json'
-    # the observer's output goes to a file, not a pipe nobody reads while the player runs (a
-    # full pipe would block the observer)
-    obs_log = open(tmp_path / 'observer.log', 'w')
-    obs = subprocess.Popen(
-        [
-            sys.executable,
-            str(HERE / 'observer_player.py'),
-            str(out),
-            '--count',
-            str(count),
-            '--timeout',
-            str(timeout),
-        ],
-        cwd=tmp_path,
-        env=ros_env(),
-        stdout=obs_log,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
     args = [
         str(ros_executable('player')),
         '--ros-args',
@@ -60,26 +41,44 @@ def _play(ros_executable, install, tmp_path, bag, count, params=None, timeout=40
     ]
     for k, v in (params or {}).items():
         args += ['-p', f'{k}:={v}']
-    try:
-        pl = subprocess.run(
-            args,
+    # the observer's output goes to a file, not a pipe nobody reads while the player runs (a
+    # full pipe would block the observer)
+    with open(tmp_path / 'observer.log', 'w') as obs_log:
+        obs = subprocess.Popen(
+            [
+                sys.executable,
+                str(HERE / 'observer_player.py'),
+                str(out),
+                '--count',
+                str(count),
+                '--timeout',
+                str(timeout),
+            ],
             cwd=tmp_path,
-            env=installed_env(install),
-            capture_output=True,
+            env=ros_env(),
+            stdout=obs_log,
+            stderr=subprocess.STDOUT,
             text=True,
-            timeout=timeout + 60,
         )
         try:
-            # the observer stops by itself: its --timeout, then at most 10 s of draining, plus its
-            # start-up (seconds on a loaded machine)
-            obs.wait(timeout=timeout + 40)
-        except subprocess.TimeoutExpired:
-            pass
-    finally:
-        if obs.poll() is None:
-            obs.kill()
-            obs.wait()
-        obs_log.close()
+            pl = subprocess.run(
+                args,
+                cwd=tmp_path,
+                env=installed_env(install),
+                capture_output=True,
+                text=True,
+                timeout=timeout + 60,
+            )
+            try:
+                # the observer stops by itself: its --timeout, then at most 10 s of draining,
+                # plus its start-up (seconds on a loaded machine)
+                obs.wait(timeout=timeout + 40)
+            except subprocess.TimeoutExpired:
+                pass
+        finally:
+            if obs.poll() is None:
+                obs.kill()
+                obs.wait()
     o_text = (tmp_path / 'observer.log').read_text()
     assert pl.returncode == 0, pl.stdout + pl.stderr
     assert obs.returncode == 0, f'observer exit {obs.returncode}: {o_text}\n{pl.stderr}'
