@@ -24,6 +24,9 @@ PD runs for every ``--changes``; the MPC runs (the slow part) for ``--mpc-change
 10 %), rudder travel ∫|δ̇| dt (°), solve time p50/p99 (ms) against the control period. Then the
 identified models as simulators of the PD loop: PD run on each model (multi-step prediction,
 Eq. 2 heading, servo model) against PD on the true ship, overshoot and settling time compared.
+And the models' open-loop yaw response: the heading after a held rudder step near hard over
+(Mariner 35 deg for 45 s, USV 30 deg for 6 s) from straight ahead, each model's multi-step
+prediction against the true ship's: what an MPC plans with, beyond the zigzag's rudder angles.
 Prints tables; writes the figure of the heading responses (the MPC changes). Timings are wall
 clock on whatever machine runs it (the load average is printed at the start and the end).
 """
@@ -56,6 +59,9 @@ ZIGZAG_HALF_PERIOD = {'mariner': 60.0, 'usv': 6.0}  # s between setpoint flips w
 LEARN_S = {'mariner': 700.0, 'usv': 300.0}  # simulated s of online learning
 ONLINE_RTF = {'mariner': 5.0, 'usv': 2.0}  # paced: the training worker runs in wall time
 HOLD_S = {'mariner': 60.0, 'usv': 6.0}  # MPC holds the heading before the change
+# open-loop check: a held rudder command near hard over from straight ahead, this long
+OPEN_LOOP_RUDDER_DEG = {'mariner': 35.0, 'usv': 30.0}
+OPEN_LOOP_S = {'mariner': 45.0, 'usv': 6.0}
 
 
 def load():
@@ -148,6 +154,33 @@ def online_model(ship, rtf, pd, priority):
     return agent, run
 
 
+class HeldRudder:
+    """A 'controller' that commands one rudder angle (rad) throughout: an open-loop step."""
+
+    def __init__(self, angle_rad: float):
+        self.angle = float(angle_rad)
+        self.solve_times = []
+
+    def command(self, t, psi, r, psi_d, state=None):
+        return self.angle
+
+
+def open_loop_response(ship, model):
+    """
+    Heading (deg) after a third, two thirds and all of OPEN_LOOP_S under a held rudder step.
+
+    From straight ahead at the design speed, the rudder through the servo model; the model's own
+    multi-step prediction (``control.model_heading_change``, as the PD-on-the-model rows).
+    """
+    n = OPEN_LOOP_S[ship]
+    res = C.model_heading_change(
+        ship, model, DT, HeldRudder(math.radians(OPEN_LOOP_RUDDER_DEG[ship])), 0.0, n
+    )
+    return [
+        float(np.degrees(res.psi[int(round(f * n / DT))])) for f in (1.0 / 3.0, 2.0 / 3.0, 1.0)
+    ]
+
+
 def fmt(v, nd=1):
     if isinstance(v, float) and math.isinf(v):
         return 'not settled'
@@ -214,6 +247,7 @@ def main():
     results = []  # (ship, change, controller, metrics, period)
     curves = {}  # (ship, change) -> {controller: (t, psi_deg)}
     sim_rows = []
+    open_rows = []  # (ship, model, [psi after 1/3, 2/3, 3/3 of OPEN_LOOP_S] or an error)
     for ship in args.ships:
         dur = DURATION[ship]
         models = (
@@ -223,6 +257,19 @@ def main():
         if not args.no_online:
             rtf = args.online_rtf or ONLINE_RTF[ship]
             online = online_model(ship, rtf, C.PIDAutopilot.for_ship(ship), args.trainer_priority)
+        # the models' open-loop yaw response against the true ship's: what the MPC plans with
+        max_step = getattr(make_ship(ship), 'max_step', None)
+        step_models = {'true': C.TrueModelPredictor(ship, DT, max_step)}
+        if models:
+            step_models['per-ddpg (zigzag)'] = models['per-ddpg']
+            step_models['poly3 (zigzag)'] = models['poly3']
+        if online is not None and online[0] is not None:
+            step_models['per-ddpg (online)'] = online[0]
+        for name, model in step_models.items():
+            try:
+                open_rows.append((ship, name, open_loop_response(ship, model)))
+            except C.ControlError as exc:
+                open_rows.append((ship, name, str(exc)))
         for ch in changes:
             pd = C.PIDAutopilot.for_ship(ship)
             runs = {'pd': (C.heading_change(ship, pd, ch, dur), DT)}
@@ -319,6 +366,22 @@ def main():
         print(
             f'| {ship} | {ch:g} | {name} | {fmt(true["overshoot_deg"], 2)} / '
             f'{fmt(m["overshoot_deg"], 2)} | {fmt(st)} / {fmt(sm)} | {rel * 100:+.1f} % |'
+        )
+
+    print('\nOpen loop: heading (deg) under a held rudder step from straight ahead, model against '
+          'the true ship:\n')
+    print('| ship | rudder (deg) | model | heading after t/3, 2t/3, t | t (s) | error at t |')
+    print('|---|---|---|---|---|---|')
+    truth = {ship: psi for ship, name, psi in open_rows if name == 'true'}
+    for ship, name, psi in open_rows:
+        if isinstance(psi, str):
+            print(f'| {ship} | {OPEN_LOOP_RUDDER_DEG[ship]:g} | {name} | {psi} | | |')
+            continue
+        err = (psi[-1] - truth[ship][-1]) / truth[ship][-1] if truth.get(ship) else math.nan
+        print(
+            f'| {ship} | {OPEN_LOOP_RUDDER_DEG[ship]:g} | {name} | '
+            + ', '.join(f'{p:.1f}' for p in psi)
+            + f' | {OPEN_LOOP_S[ship]:g} | {err * 100:+.1f} % |'
         )
 
     if args.figure:
