@@ -1,5 +1,5 @@
 """
-What a model of the state alone can reach one step ahead on measured data, against one with history.
+What a model of the state alone reaches one step ahead on measured data, against one with history.
 
     .venv/bin/python benchmarks/markov_ceiling.py [--kvlcc2-dir DIR] [--lags 0 1 2 4]
 
@@ -29,15 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ship_ident.reproduction import (  # noqa: E402
-    HSVA_TEST_IN_RANGE,
-    HSVA_TRAIN,
-    KVLCC2_DIR_DEFAULT,
-    read_hsva,
-)
+from real_data import load_set  # noqa: E402  (the same KVLCC2 train / test split)
+
+from ship_ident.errors import ShipIdentError  # noqa: E402
 
 RIDGE = 1e-6
 
@@ -75,16 +71,22 @@ def skill(train, tests, lags, quadratic):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument(
-        '--kvlcc2-dir', default=os.environ.get('SHIP_IDENT_KVLCC2_DIR', KVLCC2_DIR_DEFAULT)
+        '--kvlcc2-dir', help='the data set (default: $SHIP_IDENT_KVLCC2_DIR or ../shared/data)'
     )
     ap.add_argument('--lags', nargs='+', type=int, default=[0, 1, 2, 4])
     args = ap.parse_args(argv)
-    d = os.path.join(args.kvlcc2_dir, 'hsva')
-    if not os.path.isfile(os.path.join(d, HSVA_TRAIN)):
-        raise SystemExit(f'KVLCC2 data not found under {d} (--kvlcc2-dir)')
-    train = states(read_hsva(os.path.join(d, HSVA_TRAIN)))
-    tests = [states(read_hsva(os.path.join(d, f))) for f in HSVA_TEST_IN_RANGE]
-    print(f'KVLCC2: train {HSVA_TRAIN} ({train.shape[0]} samples), {len(tests)} test files\n')
+    if args.kvlcc2_dir:
+        os.environ['SHIP_IDENT_KVLCC2_DIR'] = args.kvlcc2_dir
+    try:
+        train_trs, test_trs = load_set('kvlcc2', None)
+    except ShipIdentError as exc:
+        raise SystemExit(f'KVLCC2 data: {exc} (--kvlcc2-dir)') from None
+    train = states(train_trs[0])
+    tests = [states(t) for t in test_trs]
+    print(
+        f'KVLCC2: train {train_trs[0].source} ({train.shape[0]} samples), '
+        f'{len(tests)} test files\n'
+    )
     print('| inputs | lags | one-step skill | u | v | r |')
     print('|---|---|---|---|---|---|')
     for lags in args.lags:
