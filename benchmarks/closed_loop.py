@@ -16,8 +16,9 @@ For each ship and heading change, from straight ahead at the design speed (simul
 * ``mpc-online``: MPC through the per-ddpg model the identifier core (ship_ident.online, its
   training worker process) learned from nothing in the same run, while the PD autopilot sailed a
   setpoint zigzag (±20° about the initial heading), paced at ``--online-rtf`` times real time
-  (Mariner 700 s at 5x, USV 300 s at 2x); then the MPC takes over, holds the heading for a
-  settling time and makes the change.
+  (Mariner 700 s at 5x, USV 300 s at 2x), the agent making as many updates as its worker can
+  (``--updates-per-sample`` N: N per transition, the identifier's parameter); then the MPC takes
+  over, holds the heading for a settling time and makes the change.
 
 PD runs for every ``--changes``; the MPC runs (the slow part) for ``--mpc-changes`` (default 30°;
 ``--full``: every change). Per run: overshoot (°), settling time to ±1° (s), steady error (°, last
@@ -104,7 +105,7 @@ def offline_models(ship, budget_s, random_too):
     return out
 
 
-def online_model(ship, rtf, pd, priority):
+def online_model(ship, rtf, pd, priority, updates_per_sample=0.0):
     """Learn per-ddpg online while PD sails a setpoint zigzag; returns (model, run)."""
     from ship_ident.online import OnlineConfig, OnlineIdentifier
 
@@ -115,6 +116,7 @@ def online_model(ship, rtf, pd, priority):
             seed=0,
             trainer_priority=priority,
             trainer_between_states=False,
+            updates_per_sample=updates_per_sample,
         )
     )
     run = ManeuverRun(ship, 'external', rate_hz=1 / DT)
@@ -238,6 +240,13 @@ def main():
         help='CPU priority of the online training worker (the node defaults to idle; '
         'on a machine loaded by other jobs an idle worker gets almost nothing)',
     )
+    ap.add_argument(
+        '--updates-per-sample',
+        type=float,
+        default=0.0,
+        help='the online agent\'s updates per transition (the identifier parameter; 0: as many '
+        'as the worker can, the node\'s default; docs/closed_loop.md measured 5 against 0)',
+    )
     ap.add_argument('--figure', default=str(REPO / 'docs' / 'closed_loop.png'))
     args = ap.parse_args()
     changes = args.changes
@@ -256,7 +265,13 @@ def main():
         online = None
         if not args.no_online:
             rtf = args.online_rtf or ONLINE_RTF[ship]
-            online = online_model(ship, rtf, C.PIDAutopilot.for_ship(ship), args.trainer_priority)
+            online = online_model(
+                ship,
+                rtf,
+                C.PIDAutopilot.for_ship(ship),
+                args.trainer_priority,
+                args.updates_per_sample,
+            )
         # the models' open-loop yaw response against the true ship's: what the MPC plans with
         max_step = getattr(make_ship(ship), 'max_step', None)
         step_models = {'true': C.TrueModelPredictor(ship, DT, max_step)}
