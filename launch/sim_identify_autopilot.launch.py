@@ -2,13 +2,11 @@
 Simulator -> identifier (learning online) -> autopilot (MPC on the identifier's latest save).
 
     ros2 launch ship_ident sim_identify_autopilot.launch.py model_path:=/tmp/ship_model
-        [ship:=usv] [real_time_factor:=1.0] [updates_per_sample:=5.0]
+        [ship:=usv] [real_time_factor:=1.0]
 
 The simulator (config/<ship>.yaml, maneuver external) is steered by the autopilot; the identifier
 (config/identifier.yaml) learns from the same topics and saves its model to model_path every
-save_period_s, with 5 agent updates per transition (a model trained as many times as the worker
-can over the same data predicts the large-rudder turns worse; docs/closed_loop.md). Until the
-first save the autopilot steers with pd (wait_for_model), then the MPC
+save_period_s. Until the first save the autopilot steers with pd (wait_for_model), then the MPC
 takes over and reloads each new save. Excite the ship while it learns by changing the setpoint,
 e.g. ``ros2 param set /autopilot heading_setpoint_deg 20.0`` and back to 340.0, a few times.
 """
@@ -45,12 +43,6 @@ def generate_launch_description():
                 description='simulated seconds per wall second',
             ),
             DeclareLaunchArgument(
-                'updates_per_sample',
-                default_value='5.0',
-                description='identifier agent updates per transition: 5 keeps the model good '
-                'for control (docs/closed_loop.md); 0 = as many as the worker can',
-            ),
-            DeclareLaunchArgument(
                 'use_sim_time',
                 default_value='true',
                 choices=['true', 'false'],
@@ -79,13 +71,7 @@ def generate_launch_description():
                 output='screen',
                 parameters=[
                     PathJoinSubstitution([share, 'config', 'identifier.yaml']),
-                    {
-                        'model_path': model_path,
-                        'use_sim_time': use_sim_time,
-                        'updates_per_sample': ParameterValue(
-                            LaunchConfiguration('updates_per_sample'), value_type=float
-                        ),
-                    },
+                    {'model_path': model_path, 'use_sim_time': use_sim_time},
                 ],
             ),
             Node(
