@@ -389,10 +389,11 @@ def main():
     print('|---|---|---|---|---|---|')
     truth = {ship: psi for ship, name, psi in open_rows if name == 'true'}
     for ship, name, psi in open_rows:
-        if isinstance(psi, str):
+        if isinstance(psi, str):  # the model diverged
             print(f'| {ship} | {OPEN_LOOP_RUDDER_DEG[ship]:g} | {name} | {psi} | | |')
             continue
-        err = (psi[-1] - truth[ship][-1]) / truth[ship][-1] if truth.get(ship) else math.nan
+        ref = truth.get(ship)
+        err = (psi[-1] - ref[-1]) / ref[-1] if isinstance(ref, list) else math.nan
         print(
             f'| {ship} | {OPEN_LOOP_RUDDER_DEG[ship]:g} | {name} | '
             + ', '.join(f'{p:.1f}' for p in psi)
