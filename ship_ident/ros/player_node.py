@@ -616,7 +616,7 @@ def main(args=None):
         if not stop:
             building[0] = True
             try:
-                node = PlayerNode()
+                node = runtime.construct(PlayerNode)
             finally:
                 building[0] = False
         if node is not None and not stop:

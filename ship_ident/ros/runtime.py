@@ -20,6 +20,7 @@ from nav_msgs.msg import Odometry
 from rclpy.callback_groups import CallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64
 
@@ -254,14 +255,48 @@ def count_and_log(node, exc):
     )
 
 
+def construct(node_class):
+    """
+    Return ``node_class()``; if its ``__init__`` raises, destroy what it had made, then re-raise.
+
+    A node's constructor can fail after rclpy's ``Node.__init__`` created the rcl node, its
+    parameter services and the rosout publisher (a parameter out of range, say). Left to the
+    garbage collector, that half-built node is destroyed at some later collection, possibly at
+    interpreter exit after ``rclpy.shutdown()``, with the middleware's threads still running:
+    here it is destroyed at once, before the context is shut down, as a finished node would be.
+    """
+    node = node_class.__new__(node_class)
+    try:
+        node.__init__()
+    except BaseException:
+        destroy_partial(node)
+        raise
+    return node
+
+
+def destroy_partial(node) -> None:
+    """
+    Destroy the rclpy objects of a node whose constructor raised (no-op if it made none).
+
+    rclpy's own ``Node.destroy_node`` is called, not a subclass override, which may rely on
+    attributes the constructor never set. An error here (e.g. ``Node.__init__`` itself failed
+    before it had a handle) is dropped: the constructor's exception is the one to report.
+    """
+    try:
+        Node.destroy_node(node)
+    except Exception:
+        pass
+
+
 def run(node_name: str, make_node, args=None, finish=None) -> int:
     """
     Run the body of a node's ``main(args)``.
 
-    Init, build with ``make_node()``, spin until signalled, ``finish(node)`` (e.g. a final save)
-    before the node is destroyed. A ShipIdentError while building or spinning is one error line
-    and status 2; a signal is a clean stop, status 0. A node with a true ``events_executor``
-    attribute spins in the EventsExecutor (:func:`make_executor`).
+    Init, build with ``make_node()`` (a node class is built by :func:`construct`), spin until
+    signalled, ``finish(node)`` (e.g. a final save) before the node is destroyed. A
+    ShipIdentError while building or spinning is one error line and status 2; a signal is a clean
+    stop, status 0. A node with a true ``events_executor`` attribute spins in the EventsExecutor
+    (:func:`make_executor`).
     """
     rc = 0
     node = None
@@ -277,7 +312,7 @@ def run(node_name: str, make_node, args=None, finish=None) -> int:
         stop, previous = install_stop_handlers()
         try:
             if not stop:
-                node = make_node()
+                node = construct(make_node) if isinstance(make_node, type) else make_node()
             if node is not None and not stop:
                 spin_until_signalled(
                     node,

@@ -485,7 +485,7 @@ def main(args=None):
     try:
         if stop:
             return 0
-        node = SimulatorNode()
+        node = runtime.construct(SimulatorNode)
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while not stop and not node.finished.done():

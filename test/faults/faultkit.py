@@ -448,18 +448,27 @@ def check_startup_refusals(exe, env, probe, tmp, base_args=(), workers=3):
     def one(item):
         arg, label = item
         name = arg.split(':=')[0]
-        p = subprocess.run(
+        # a process that does not exit is sent SIGABRT: faulthandler prints every thread's stack
+        p = subprocess.Popen(
             [str(exe), '--ros-args'] + list(base_args) + ['-p', arg],
             cwd=str(tmp),
-            env=env,
-            capture_output=True,
+            env=dict(env, PYTHONFAULTHANDLER='1'),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
             text=True,
-            timeout=90,
         )
         try:
-            assert_one_clear_error(
-                p.returncode, p.stdout + p.stderr, [name], what=f'-p {arg} ({label})'
-            )
+            out, err = p.communicate(timeout=90)
+        except subprocess.TimeoutExpired:
+            p.send_signal(signal.SIGABRT)
+            try:
+                out, err = p.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                out, err = p.communicate()
+            return f'-p {arg} ({label}): no exit within 90 s; its output:\n' + (out + err)[-3500:]
+        try:
+            assert_one_clear_error(p.returncode, out + err, [name], what=f'-p {arg} ({label})')
             return None
         except AssertionError as exc:
             return str(exc)[:600]

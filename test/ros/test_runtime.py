@@ -103,3 +103,57 @@ def test_stop_signal_while_the_node_module_is_imported_is_a_quiet_exit():
     p = _run(IMPORT_STOP)
     assert p.returncode == 0, p.stderr
     assert 'Traceback' not in p.stderr and 'ImportError' not in p.stderr, p.stderr
+
+
+HALF_BUILT = r'''
+import rclpy
+from rclpy.node import Node
+from ship_ident.errors import ShipIdentError
+from ship_ident.ros import runtime
+
+made = []
+
+
+class HalfBuilt(Node):
+    def __init__(self):
+        super().__init__('half_built_probe')
+        made.append(self)
+        self.add_on_set_parameters_callback(self._cb)  # a cycle: only a GC pass would free it
+        raise ShipIdentError('parameter x: out of range')
+
+    def _cb(self, params):
+        return None
+
+    def destroy_node(self):
+        raise AssertionError('the subclass override must not be called on a half-built node')
+
+
+rc = runtime.run('half_built', HalfBuilt)
+node = made[0]
+# rclpy's Node.destroy_node already ran: its services and publishers are gone, so is the rcl node
+print('entities left', len(list(node.publishers)) + len(list(node.services)))
+try:
+    node.get_name()
+    print('handle alive')
+except Exception as exc:
+    print('handle destroyed:', type(exc).__name__)
+print('rc', rc)
+'''
+
+
+def test_a_node_whose_constructor_fails_is_destroyed_before_shutdown():
+    """
+    A half-built node is destroyed at once, not by a garbage collection at exit.
+
+    Seen once in CI: a simulator started with an out-of-range parameter printed its one error
+    line, then did not exit within 90 s. Its half-built node (rcl node, parameter services,
+    rosout publisher; held in a reference cycle) was left to be collected after
+    ``rclpy.shutdown()``, during interpreter exit.
+    """
+    p = _run(HALF_BUILT)
+    assert p.returncode == 0, p.stderr
+    assert 'rc 2' in p.stdout, p.stdout + p.stderr
+    assert 'entities left 0' in p.stdout, p.stdout + p.stderr
+    assert 'handle destroyed: InvalidHandle' in p.stdout, p.stdout + p.stderr
+    assert 'half_built: error: parameter x: out of range' in p.stderr, p.stderr
+    assert 'Traceback' not in p.stderr, p.stderr
