@@ -260,10 +260,11 @@ def construct(node_class):
     Return ``node_class()``; if its ``__init__`` raises, destroy what it had made, then re-raise.
 
     A node's constructor can fail after rclpy's ``Node.__init__`` created the rcl node, its
-    parameter services and the rosout publisher (a parameter out of range, say). Left to the
-    garbage collector, that half-built node is destroyed at some later collection, possibly at
-    interpreter exit after ``rclpy.shutdown()``, with the middleware's threads still running:
-    here it is destroyed at once, before the context is shut down, as a finished node would be.
+    parameter services and the rosout publisher (a parameter out of range, say). Dropped, that
+    half-built node goes when its last reference does: at once, or, held in a reference cycle (a
+    bound method registered as a parameter callback), at some later garbage collection, possibly
+    after ``rclpy.shutdown()`` or during interpreter exit. Here it is destroyed at once, the way a
+    finished node is (its entities first, then the rcl node), before the context is shut down.
     """
     node = node_class.__new__(node_class)
     try:

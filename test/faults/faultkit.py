@@ -442,17 +442,25 @@ def startup_values(probe):
 
 
 def check_startup_refusals(exe, env, probe, tmp, base_args=(), workers=3):
-    """Start the node once per invalid value: exit 2, one error line naming the parameter."""
+    """
+    Start the node once per invalid value: exit 2, one error line naming the parameter.
+
+    ``workers`` processes run at a time, each worker's one after the other in a ROS domain of its
+    own. In one shared domain they discovered each other, and Fast DDS 2.14 can deadlock when a
+    participant is destroyed while a remote one's endpoints are being removed (seen once in CI and
+    caught here with gdb: the exiting node's ``rmw_destroy_node`` -> ``destroy_participant`` ->
+    ``DomainParticipant::set_listener`` waiting on a discovery callback blocked on a lock; the
+    process printed its error line and never exited).
+    """
     from concurrent.futures import ThreadPoolExecutor
 
-    def one(item):
+    def one(item, env_w):
         arg, label = item
         name = arg.split(':=')[0]
-        # a process that does not exit is sent SIGABRT: faulthandler prints every thread's stack
         p = subprocess.Popen(
             [str(exe), '--ros-args'] + list(base_args) + ['-p', arg],
             cwd=str(tmp),
-            env=dict(env, PYTHONFAULTHANDLER='1'),
+            env=env_w,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -460,23 +468,24 @@ def check_startup_refusals(exe, env, probe, tmp, base_args=(), workers=3):
         try:
             out, err = p.communicate(timeout=90)
         except subprocess.TimeoutExpired:
-            p.send_signal(signal.SIGABRT)
-            try:
-                out, err = p.communicate(timeout=20)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                out, err = p.communicate()
-            return f'-p {arg} ({label}): no exit within 90 s; its output:\n' + (out + err)[-3500:]
+            p.kill()
+            out, err = p.communicate()
+            return f'-p {arg} ({label}): no exit within 90 s; its output:\n' + (out + err)[-3000:]
         try:
             assert_one_clear_error(p.returncode, out + err, [name], what=f'-p {arg} ({label})')
             return None
         except AssertionError as exc:
             return str(exc)[:600]
 
+    def chunk(w):
+        # this session's domain (20-99, ros_testing) + 100 + w: private too, and within 0-232
+        env_w = dict(env, ROS_DOMAIN_ID=str(int(env['ROS_DOMAIN_ID']) + 100 + w))
+        return [one(item, env_w) for item in vals[w::workers]]
+
     vals = startup_values(probe)
     assert vals
     with ThreadPoolExecutor(workers) as ex:
-        fails = [f for f in ex.map(one, vals) if f]
+        fails = [f for part in ex.map(chunk, range(workers)) for f in part if f]
     assert (
         not fails
     ), f'{len(fails)} of {len(vals)} bad start-up values misbehaved:\n\n' + '\n\n'.join(fails)

@@ -145,10 +145,9 @@ def test_a_node_whose_constructor_fails_is_destroyed_before_shutdown():
     """
     A half-built node is destroyed at once, not by a garbage collection at exit.
 
-    Seen once in CI: a simulator started with an out-of-range parameter printed its one error
-    line, then did not exit within 90 s. Its half-built node (rcl node, parameter services,
-    rosout publisher; held in a reference cycle) was left to be collected after
-    ``rclpy.shutdown()``, during interpreter exit.
+    Its rcl node, parameter services and rosout publisher are held in a reference cycle here (a
+    parameter callback, a bound method): without :func:`runtime.construct` they would outlive
+    ``rclpy.shutdown()``.
     """
     p = _run(HALF_BUILT)
     assert p.returncode == 0, p.stderr
