@@ -2,9 +2,10 @@
 Actor and critic networks of the improved PER-DDPG (Zhu et al. 2023, section 3.3 and Fig. 2).
 
 Actor ``mu(s)``: 4 inputs ``[u, v, r, delta]`` -> ``n_hidden`` fully connected layers of 128 units
-with ReLU -> 3 outputs. The paper says "the hidden layer consists of multiple FC layers with 128
-neurons"; we use two hidden layers (``ACTOR_HIDDEN_LAYERS``), the depth of Lillicrap et al.'s
-(2015) low-dimensional DDPG networks, which the paper defers to for unstated details.
+with ReLU (Lillicrap et al. 2015; ``activation='tanh'``: tanh) -> 3 outputs. The paper says "the
+hidden layer consists of multiple FC layers with 128 neurons"; we use two hidden layers
+(``ACTOR_HIDDEN_LAYERS``), the depth of Lillicrap et al.'s (2015) low-dimensional DDPG networks,
+which the paper defers to for unstated details.
 
 Output heads:
 
@@ -36,7 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ship_ident.learning.numpy_nets import HEADS, NumpyActor, check_arrays
+from ship_ident.learning.numpy_nets import ACTIVATIONS, HEADS, NumpyActor, check_arrays
 
 HIDDEN = 128  # Zhu et al. 2023, section 3.3: FC layers of 128 neurons
 ACTOR_HIDDEN_LAYERS = 2  # "multiple FC layers"; 2 as Lillicrap et al. 2015
@@ -56,15 +57,21 @@ class Actor(nn.Module):
         hidden: int = HIDDEN,
         n_hidden: int = ACTOR_HIDDEN_LAYERS,
         head: str = 'sigmoid_tanh',
+        activation: str = 'relu',
     ):
         super().__init__()
         if head not in HEADS:
             raise ValueError(f'unknown actor head {head!r}; choose one of {HEADS}')
-        self.head = head
+        if activation not in ACTIVATIONS:
+            raise ValueError(
+                f'unknown actor activation {activation!r}; choose one of {ACTIVATIONS}'
+            )
+        self.head, self.activation = head, activation
+        act = nn.ReLU if activation == 'relu' else nn.Tanh
         layers: List[nn.Module] = []
         w = n_in
         for _ in range(n_hidden):
-            layers += [nn.Linear(w, hidden), nn.ReLU()]
+            layers += [nn.Linear(w, hidden), act()]
             w = hidden
         self.body = nn.Sequential(*layers)
         self.out = nn.Linear(w, n_out)
@@ -117,4 +124,6 @@ def load_arrays(module: nn.Module, prefix: str, tensors: Dict[str, np.ndarray]) 
 
 def numpy_actor(actor: Actor) -> NumpyActor:
     """Return a float64 NumPy copy of an :class:`Actor`'s forward pass (see :mod:`.numpy_nets`)."""
-    return NumpyActor.from_arrays(state_arrays(actor, 'actor'), 'actor', actor.head)
+    return NumpyActor.from_arrays(
+        state_arrays(actor, 'actor'), 'actor', actor.head, actor.activation
+    )

@@ -16,6 +16,7 @@ from typing import Dict, List, Tuple
 import numpy as np
 
 HEADS = ('sigmoid_tanh', 'linear')
+ACTIVATIONS = ('relu', 'tanh')  # between the actor's hidden layers
 
 
 def actor_shapes(n_in: int, n_out: int, hidden: int, n_hidden: int) -> Dict[str, Tuple[int, ...]]:
@@ -74,16 +75,25 @@ class NumpyActor:
     It is a cheap single-state prediction, ~5-10 µs a call; a torch forward costs ~30-60 µs of
     dispatch overhead (``benchmarks/learner_speed.py``).
 
-    ``W[i]`` are (in, out) matrices, ``b[i]`` the biases; ReLU between the layers, then the head.
+    ``W[i]`` are (in, out) matrices, ``b[i]`` the biases; ``activation`` (ReLU or tanh) between
+    the layers, then the head.
     """
 
-    def __init__(self, W: List[np.ndarray], b: List[np.ndarray], head: str):
+    def __init__(
+        self, W: List[np.ndarray], b: List[np.ndarray], head: str, activation: str = 'relu'
+    ):
         if head not in HEADS:
             raise ValueError(f'unknown actor head {head!r}; choose one of {HEADS}')
-        self.W, self.b, self.head = W, b, head
+        if activation not in ACTIVATIONS:
+            raise ValueError(
+                f'unknown actor activation {activation!r}; choose one of {ACTIVATIONS}'
+            )
+        self.W, self.b, self.head, self.activation = W, b, head, activation
 
     @classmethod
-    def from_arrays(cls, tensors: Dict[str, np.ndarray], prefix: str, head: str) -> 'NumpyActor':
+    def from_arrays(
+        cls, tensors: Dict[str, np.ndarray], prefix: str, head: str, activation: str = 'relu'
+    ) -> 'NumpyActor':
         """From the arrays ``prefix.body.<2i>.weight`` … ``prefix.out.bias`` (torch's layout)."""
         n_hidden = sum(
             1 for k in tensors if k.startswith(f'{prefix}.body.') and k.endswith('.weight')
@@ -91,7 +101,7 @@ class NumpyActor:
         names = [f'{prefix}.body.{2 * i}' for i in range(n_hidden)] + [f'{prefix}.out']
         W = [np.asarray(tensors[n + '.weight'], dtype=np.float64).T.copy() for n in names]
         b = [np.asarray(tensors[n + '.bias'], dtype=np.float64).copy() for n in names]
-        return cls(W, b, head)
+        return cls(W, b, head, activation)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         h = x
@@ -99,7 +109,10 @@ class NumpyActor:
         for i in range(n):
             h = h @ self.W[i]
             h += self.b[i]
-            np.maximum(h, 0.0, out=h)
+            if self.activation == 'relu':
+                np.maximum(h, 0.0, out=h)
+            else:
+                np.tanh(h, out=h)
         z = h @ self.W[n] + self.b[n]
         if self.head == 'sigmoid_tanh':
             # one tanh call: sigmoid(x) = (1 + tanh(x / 2)) / 2

@@ -64,6 +64,9 @@ class Hyperparameters:
     hidden: int = 128  # "FC layers with 128 neurons"
     actor_hidden_layers: int = 2  # "multiple FC layers": 2, as Lillicrap et al. 2015
     actor_head: str = 'sigmoid_tanh'  # "the output layer employs the sigmoid and tanh functions"
+    # between the hidden layers; not stated in the paper: Lillicrap et al.'s (2015) rectifiers.
+    # 'tanh': smooth, extrapolates a turn beyond the training rudder angles (docs/closed_loop.md)
+    actor_activation: str = 'relu'
     # --- replay and updates: Zhu et al. 2023, section 3.3 ----------------------------------------
     buffer_size: int = 1000  # "replay memory buffer size ... 1000"
     batch_size: int = 128  # "batch update size ... 128"
@@ -239,11 +242,21 @@ class PerDdpg(Method):
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(self.seed)
                 actor = Actor(
-                    STATE_DIM, ACTION_DIM, hp.hidden, hp.actor_hidden_layers, hp.actor_head
+                    STATE_DIM,
+                    ACTION_DIM,
+                    hp.hidden,
+                    hp.actor_hidden_layers,
+                    hp.actor_head,
+                    hp.actor_activation,
                 )
                 critic = Critic(STATE_DIM, ACTION_DIM, hp.hidden)
             target_actor = Actor(
-                STATE_DIM, ACTION_DIM, hp.hidden, hp.actor_hidden_layers, hp.actor_head
+                STATE_DIM,
+                ACTION_DIM,
+                hp.hidden,
+                hp.actor_hidden_layers,
+                hp.actor_head,
+                hp.actor_activation,
             )
             target_critic = Critic(STATE_DIM, ACTION_DIM, hp.hidden)
             target_actor.load_state_dict(actor.state_dict())
@@ -289,6 +302,7 @@ class PerDdpg(Method):
         hp = self.hp
         choices = {
             'actor_head': ('sigmoid_tanh', 'linear'),
+            'actor_activation': ('relu', 'tanh'),
             'exploration': ('ou', 'gaussian'),
             'parameterisation': ('absolute', 'residual', 'scaled_residual'),
             'interaction': ('episodes', 'replay_all'),
@@ -910,7 +924,9 @@ class PerDdpg(Method):
         if self._np_actor is None:
             which = 'target_actor' if self.hp.predict_with == 'target' else 'actor'
             if self._nets is None and self._arrays is not None:  # a loaded model: no torch
-                self._np_actor = NumpyActor.from_arrays(self._arrays, which, self.hp.actor_head)
+                self._np_actor = NumpyActor.from_arrays(
+                    self._arrays, which, self.hp.actor_head, self.hp.actor_activation
+                )
             else:
                 from ship_ident.learning.networks import numpy_actor
 

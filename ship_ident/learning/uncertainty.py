@@ -128,6 +128,11 @@ def _relu(h):
     return h
 
 
+def _tanh(h):
+    np.tanh(h, out=h)
+    return h
+
+
 def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
     """Return a :class:`_Stack` of per-ddpg-family or mlp members, or None (generic loop used)."""
     if not members:
@@ -137,13 +142,20 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
         acts = [m._si_predictor() for m in members]
         heads = {a.head for a in acts}
         params = {m.hp.parameterisation for m in members}
-        if len(heads) != 1 or len(params) != 1 or len({len(a.W) for a in acts}) != 1:
+        activations = {a.activation for a in acts}
+        if (
+            len(heads) != 1
+            or len(params) != 1
+            or len(activations) != 1
+            or len({len(a.W) for a in acts}) != 1
+        ):
             return None
         absolute = params == {'absolute'}
         W = [np.stack([a.W[i] for a in acts]) for i in range(len(acts[0].W))]
         b = [np.stack([a.b[i] for a in acts])[:, None, :] for i in range(len(acts[0].W))]
         mul = np.stack([m._out_scale for m in members])[:, None, :] if absolute else None
-        return _Stack(W, b, _relu, heads.pop(), mul, residual=not absolute)
+        act = _relu if activations.pop() == 'relu' else _tanh
+        return _Stack(W, b, act, heads.pop(), mul, residual=not absolute)
     if all(getattr(m, 'name', '') == 'mlp' for m in members):
         from ship_ident.learning.baselines import _activation_np
 

@@ -1,11 +1,12 @@
 """Actor / critic structure of Zhu et al. (2023), section 3.3, and the NumPy forward."""
 
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
 from ship_ident.learning.networks import Actor, Critic, load_arrays, numpy_actor, state_arrays
-from ship_ident.learning.numpy_nets import actor_shapes, critic_shapes
+from ship_ident.learning.numpy_nets import NumpyActor, actor_shapes, critic_shapes
 
 
 def _linears(module):
@@ -55,14 +56,26 @@ def test_final_layers_start_near_zero():
 def test_numpy_actor_matches_torch():
     torch.manual_seed(1)
     for head in ('sigmoid_tanh', 'linear'):
-        actor = Actor(head=head)
-        with torch.no_grad():
-            actor.out.weight.mul_(100)
-        x = np.random.default_rng(0).normal(size=(50, 4))
-        ref = actor(torch.as_tensor(x, dtype=torch.float32)).detach().numpy()
-        npa = numpy_actor(actor)
-        assert np.allclose(npa(x), ref, atol=1e-5)
-        assert np.allclose(npa(x[3]), ref[3], atol=1e-5)  # a single state (4,)
+        for activation in ('relu', 'tanh'):
+            actor = Actor(head=head, activation=activation)
+            with torch.no_grad():
+                actor.out.weight.mul_(100)
+            x = np.random.default_rng(0).normal(size=(50, 4))
+            ref = actor(torch.as_tensor(x, dtype=torch.float32)).detach().numpy()
+            npa = numpy_actor(actor)
+            assert npa.activation == activation
+            assert np.allclose(npa(x), ref, atol=1e-5)
+            assert np.allclose(npa(x[3]), ref[3], atol=1e-5)  # a single state (4,)
+
+
+def test_tanh_actor_has_tanh_hidden_units_and_an_unknown_activation_is_refused():
+    actor = Actor(activation='tanh')
+    assert [type(m) for m in actor.body] == [nn.Linear, nn.Tanh, nn.Linear, nn.Tanh]
+    assert [type(m) for m in Actor().body] == [nn.Linear, nn.ReLU, nn.Linear, nn.ReLU]
+    with pytest.raises(ValueError, match='activation'):
+        Actor(activation='sigmoid')
+    with pytest.raises(ValueError, match='activation'):
+        NumpyActor([np.zeros((4, 3))], [np.zeros(3)], 'linear', activation='silu')
 
 
 def test_state_arrays_round_trip_and_shape_check():

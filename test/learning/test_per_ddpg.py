@@ -2,6 +2,7 @@
 
 import copy
 import dataclasses
+import json
 
 import numpy as np
 import pytest
@@ -259,7 +260,14 @@ def test_regression_term_is_in_the_actor_step():
 
 
 @pytest.mark.parametrize(
-    'bad', [{'max_epochs': 0}, {'max_epochs': float('nan')}, {'bc_alpha': -1.0}, {'bc_alpha': 'x'}]
+    'bad',
+    [
+        {'max_epochs': 0},
+        {'max_epochs': float('nan')},
+        {'bc_alpha': -1.0},
+        {'bc_alpha': 'x'},
+        {'actor_activation': 'sigmoid'},
+    ],
 )
 def test_bad_cap_or_regression_weight_is_refused(bad):
     with pytest.raises(MethodError, match=next(iter(bad))):
@@ -335,6 +343,25 @@ def test_save_load_round_trip(name):
     m2 = method_class(name).from_state(config, tensors)
     assert np.allclose(m2.predict(S), m.predict(S), rtol=1e-6, atol=1e-9)
     assert m2.ready and m2.hp == m.hp and m2.steps == 20
+
+
+def test_tanh_actor_trains_saves_and_loads_without_torch_on_the_serving_side():
+    S, Sn = linear_system(400)
+    m = make_method('per-ddpg', seed=2, actor_activation='tanh')
+    m.fit(S, Sn, n_steps=20)
+    assert isinstance(m.actor.body[1], torch.nn.Tanh)
+    config, tensors = m.get_state()
+    m2 = method_class('per-ddpg').from_state(json.loads(json.dumps(config)), tensors)
+    assert m2.hp.actor_activation == 'tanh'
+    np.testing.assert_allclose(m2.predict(S), m.predict(S), rtol=1e-6, atol=1e-9)
+    assert m2._nets is None  # the loaded model predicted with the NumPy actor
+    relu = make_method('per-ddpg', seed=2)
+    relu.fit(S, Sn, n_steps=20)
+    assert not np.allclose(relu.predict(S), m.predict(S))
+    # a model file from before the option (no actor_activation in its hyperparameters): ReLU
+    old = json.loads(json.dumps(config))
+    del old['hyperparameters']['actor_activation']
+    assert method_class('per-ddpg').from_state(old, tensors).hp.actor_activation == 'relu'
 
 
 def test_from_state_refuses_mismatches():

@@ -162,11 +162,21 @@ def test_ensemble_saves_and_loads(tmp_path, mlp_ensemble):
     assert 'member2.' in text and json.loads(text)['config']['ensemble']['k'] == 3
 
 
-def test_ensemble_of_per_ddpg_stacked_equals_its_members():
+@pytest.mark.parametrize('activation', ['relu', 'tanh'])
+def test_ensemble_of_per_ddpg_stacked_equals_its_members(activation):
     S, Sn = linear_data(1500, 9)
-    e = Ensemble('per-ddpg', k=2, seed=3, learning_starts=64, batch_size=64)
-    e.fit(S, Sn, budget_s=1.0)  # equality of two ways to evaluate, not skill
+    e = Ensemble(
+        'per-ddpg',
+        k=2,
+        seed=3,
+        learning_starts=64,
+        batch_size=64,
+        actor_activation=activation,
+        max_epochs=10,  # ~200 updates a member: the cap ends the fit, not the (loaded) clock
+    )
+    e.fit(S, Sn, budget_s=60.0)  # equality of two ways to evaluate, not skill
     Z = e.member_predictions(S[:100])
+    assert e._stack is not None and e._stack.act.__name__ == f'_{activation}'  # the stacked path
     loop = np.stack([m.predict(S[:100]) for m in e.members])
     np.testing.assert_allclose(Z, loop, rtol=1e-9, atol=1e-12)
     m1, c1 = e.predict_dist(S[0])
