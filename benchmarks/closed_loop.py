@@ -49,6 +49,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from ship_ident import control as C                       # noqa: E402
+from ship_ident.commands.train import parse_params          # noqa: E402
 from ship_ident.data import atomic_write_bytes, transitions  # noqa: E402
 from ship_ident.dynamics import make_ship                 # noqa: E402
 from ship_ident.learning.base import make_method          # noqa: E402
@@ -69,7 +70,7 @@ def load():
     return '/'.join(f'{x:.1f}' for x in os.getloadavg())
 
 
-def offline_models(ship, budget_s, random_too):
+def offline_models(ship, budget_s, random_too, hp=None):
     """
     Train per-ddpg and poly3 on the 20/20 zigzag.
 
@@ -93,7 +94,7 @@ def offline_models(ship, budget_s, random_too):
         if source not in data:
             continue
         S, Sn = data[source]
-        m = make_method(name, seed=0)
+        m = make_method(name, seed=0, **((hp or {}) if name == 'per-ddpg' else {}))
         t0 = time.time()
         m.fit(S, Sn, budget_s=budget_s if name == 'per-ddpg' else None)
         out[key] = m
@@ -105,7 +106,7 @@ def offline_models(ship, budget_s, random_too):
     return out
 
 
-def online_model(ship, rtf, pd, priority, updates_per_sample=0.0):
+def online_model(ship, rtf, pd, priority, updates_per_sample=0.0, hp=None):
     """Learn per-ddpg online while PD sails a setpoint zigzag; returns (model, run)."""
     from ship_ident.online import OnlineConfig, OnlineIdentifier
 
@@ -117,6 +118,7 @@ def online_model(ship, rtf, pd, priority, updates_per_sample=0.0):
             trainer_priority=priority,
             trainer_between_states=False,
             updates_per_sample=updates_per_sample,
+            agent_hyperparameters=dict(hp or {}),
         )
     )
     run = ManeuverRun(ship, 'external', rate_hz=1 / DT)
@@ -247,8 +249,19 @@ def main():
         help='the online agent\'s updates per transition (the identifier parameter; 0: as many '
         'as the worker can, the node\'s default; docs/closed_loop.md measured 5 against 0)',
     )
+    ap.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='KEY=VALUE',
+        help='per-ddpg hyperparameter override for the offline and the online agent, as '
+        'ship-ident train --param (repeatable), e.g. actor_activation=tanh',
+    )
     ap.add_argument('--figure', default=str(REPO / 'docs' / 'closed_loop.png'))
     args = ap.parse_args()
+    hp = parse_params(args.param)
+    if hp:
+        print(f'per-ddpg hyperparameter overrides: {hp}', flush=True)
     changes = args.changes
     mpc_changes = changes if args.full else args.mpc_changes
     changes = sorted(set(changes) | set(mpc_changes))
@@ -260,7 +273,9 @@ def main():
     for ship in args.ships:
         dur = DURATION[ship]
         models = (
-            offline_models(ship, args.budget_s, args.random_too) if args.offline == 'yes' else {}
+            offline_models(ship, args.budget_s, args.random_too, hp)
+            if args.offline == 'yes'
+            else {}
         )
         online = None
         if not args.no_online:
@@ -271,6 +286,7 @@ def main():
                 C.PIDAutopilot.for_ship(ship),
                 args.trainer_priority,
                 args.updates_per_sample,
+                hp,
             )
         # the models' open-loop yaw response against the true ship's: what the MPC plans with
         max_step = getattr(make_ship(ship), 'max_step', None)

@@ -44,6 +44,7 @@ sys.path.insert(0, str(REPO))
 from ship_ident import cli  # noqa: E402
 from ship_ident.data import read_csv, transitions  # noqa: E402
 from ship_ident.evaluation import evaluate  # noqa: E402
+from ship_ident.commands.train import parse_params  # noqa: E402
 from ship_ident.learning.base import make_method  # noqa: E402
 from ship_ident.reproduction import (  # noqa: E402
     HSVA_TEST_IN_RANGE,
@@ -125,9 +126,9 @@ def load_set(name, work: Path):
     raise SystemExit(f'unknown data set {name!r}')
 
 
-def run_one(method, seed, budget_s, train, test, steps=None):
+def run_one(method, seed, budget_s, train, test, steps=None, hp=None):
     S, Sn = transitions(train)
-    m = make_method(method, seed=seed)
+    m = make_method(method, seed=seed, **(hp or {}))
     t0 = time.perf_counter()
     kw = {'budget_s': budget_s} if method not in DETERMINISTIC else {}
     if steps and method.startswith(('per-ddpg', 'ddpg')):
@@ -182,7 +183,16 @@ def main(argv=None):
     )
     ap.add_argument('--out', default=str(REPO / 'results' / 'real_data'))
     ap.add_argument('--quick', action='store_true', help='one seed, 10 s budgets (a smoke run)')
+    ap.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='KEY=VALUE',
+        help='hyperparameter override for the per-ddpg family, as ship-ident train --param '
+        '(repeatable), e.g. actor_activation=tanh',
+    )
     a = ap.parse_args(argv)
+    hp = parse_params(a.param)
     if a.quick:
         a.seeds, a.budget_s = 1, 10.0
     import torch
@@ -208,7 +218,10 @@ def main(argv=None):
             results[name] = {}
             for method in a.methods:
                 seeds = [0] if method in DETERMINISTIC else list(range(a.seeds))
-                rows = [run_one(method, s, a.budget_s, train, test, a.steps) for s in seeds]
+                kw = hp if method.startswith('per-ddpg') else {}
+                rows = [
+                    run_one(method, s, a.budget_s, train, test, a.steps, kw) for s in seeds
+                ]
                 results[name][method] = rows
                 pers = rows[0]['free_run_persistence_rmse']
                 print(
@@ -223,7 +236,13 @@ def main(argv=None):
     out = os.path.join(a.out, 'real_data.json')
     with open(out, 'w') as f:
         json.dump(
-            {'argv': sys.argv[1:], 'budget_s': a.budget_s, 'seeds': a.seeds, 'results': results},
+            {
+                'argv': sys.argv[1:],
+                'budget_s': a.budget_s,
+                'seeds': a.seeds,
+                'hyperparameters': hp,
+                'results': results,
+            },
             f,
             indent=1,
         )
