@@ -239,9 +239,9 @@ class PerDdpg(Method):
             from ship_ident.learning.networks import Actor, Critic, load_arrays
 
             hp = self.hp
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(self.seed)
-                actor = Actor(
+
+            def make_actor():
+                return Actor(
                     STATE_DIM,
                     ACTION_DIM,
                     hp.hidden,
@@ -249,15 +249,12 @@ class PerDdpg(Method):
                     hp.actor_head,
                     hp.actor_activation,
                 )
+
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(self.seed)
+                actor = make_actor()
                 critic = Critic(STATE_DIM, ACTION_DIM, hp.hidden)
-            target_actor = Actor(
-                STATE_DIM,
-                ACTION_DIM,
-                hp.hidden,
-                hp.actor_hidden_layers,
-                hp.actor_head,
-                hp.actor_activation,
-            )
+            target_actor = make_actor()
             target_critic = Critic(STATE_DIM, ACTION_DIM, hp.hidden)
             target_actor.load_state_dict(actor.state_dict())
             target_critic.load_state_dict(critic.state_dict())
