@@ -70,7 +70,7 @@ def load():
     return '/'.join(f'{x:.1f}' for x in os.getloadavg())
 
 
-def offline_models(ship, budget_s, random_too, hp=None):
+def offline_models(ship, budget_s, random_too, hp=None, seed=0):
     """
     Train per-ddpg and poly3 on the 20/20 zigzag.
 
@@ -94,7 +94,7 @@ def offline_models(ship, budget_s, random_too, hp=None):
         if source not in data:
             continue
         S, Sn = data[source]
-        m = make_method(name, seed=0, **((hp or {}) if name == 'per-ddpg' else {}))
+        m = make_method(name, seed=seed, **((hp or {}) if name == 'per-ddpg' else {}))
         t0 = time.time()
         m.fit(S, Sn, budget_s=budget_s if name == 'per-ddpg' else None)
         out[key] = m
@@ -106,7 +106,7 @@ def offline_models(ship, budget_s, random_too, hp=None):
     return out
 
 
-def online_model(ship, rtf, pd, priority, updates_per_sample=0.0, hp=None):
+def online_model(ship, rtf, pd, priority, updates_per_sample=0.0, hp=None, seed=0):
     """Learn per-ddpg online while PD sails a setpoint zigzag; returns (model, run)."""
     from ship_ident.online import OnlineConfig, OnlineIdentifier
 
@@ -114,7 +114,7 @@ def online_model(ship, rtf, pd, priority, updates_per_sample=0.0, hp=None):
         OnlineConfig(
             dt=DT,
             method='per-ddpg',
-            seed=0,
+            seed=seed,
             trainer_priority=priority,
             trainer_between_states=False,
             updates_per_sample=updates_per_sample,
@@ -257,6 +257,9 @@ def main():
         help='per-ddpg hyperparameter override for the offline and the online agent, as '
         'ship-ident train --param (repeatable), e.g. actor_activation=tanh',
     )
+    ap.add_argument(
+        '--seed', type=int, default=0, help='seed of the per-ddpg agents, offline and online'
+    )
     ap.add_argument('--figure', default=str(REPO / 'docs' / 'closed_loop.png'))
     args = ap.parse_args()
     hp = parse_params(args.param)
@@ -273,7 +276,7 @@ def main():
     for ship in args.ships:
         dur = DURATION[ship]
         models = (
-            offline_models(ship, args.budget_s, args.random_too, hp)
+            offline_models(ship, args.budget_s, args.random_too, hp, args.seed)
             if args.offline == 'yes'
             else {}
         )
@@ -287,6 +290,7 @@ def main():
                 args.trainer_priority,
                 args.updates_per_sample,
                 hp,
+                args.seed,
             )
         # the models' open-loop yaw response against the true ship's: what the MPC plans with
         max_step = getattr(make_ship(ship), 'max_step', None)
