@@ -106,6 +106,11 @@ def offline_models(ship, budget_s, random_too, hp=None, seed=0):
     return out
 
 
+def learning_setpoint_deg(leg: int) -> float:
+    """Heading setpoint (deg from the initial heading) of leg ``leg`` of the learning zigzag."""
+    return 20.0 if leg % 2 == 0 else -20.0
+
+
 def online_model(ship, rtf, pd, priority, updates_per_sample=0.0, hp=None, seed=0):
     """Learn per-ddpg online while PD sails a setpoint zigzag; returns (model, run)."""
     from ship_ident.online import OnlineConfig, OnlineIdentifier
@@ -128,7 +133,7 @@ def online_model(ship, rtf, pd, priority, updates_per_sample=0.0, hp=None, seed=
     wall0 = time.monotonic()
     try:
         for k in range(n):
-            psi_d = math.radians(20.0 if (k // half) % 2 == 0 else -20.0)
+            psi_d = math.radians(learning_setpoint_deg(k // half))
             cmd = pd.command(s.t, s.psi, s.r, psi_d)
             ident.on_rudder(s.delta)
             ident.on_state(s.t, s.u, s.v, s.r)

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import statistics
 import sys
 import time
@@ -41,19 +40,18 @@ from ship_ident.learning.base import make_method  # noqa: E402
 from ship_ident.maneuvers import ManeuverRun  # noqa: E402
 
 MIXED_DEG = (10.0, 20.0, 30.0, 15.0, 25.0, 5.0)
-PROGRAMMES = ('pm20', 'pm30', 'mixed')
 
 
-def setpoint_deg(programme: str, leg: int) -> float:
-    """Heading setpoint (deg, from the initial heading) of leg ``leg`` of a programme."""
-    sign = 1.0 if leg % 2 == 0 else -1.0
-    if programme == 'pm20':
-        return 20.0 * sign
-    if programme == 'pm30':
-        return 30.0 * sign
-    if programme == 'mixed':
-        return MIXED_DEG[(leg // 2) % len(MIXED_DEG)] * sign
-    raise SystemExit(f'unknown programme {programme!r}; choose from {PROGRAMMES}')
+def _sign(leg: int) -> float:
+    return 1.0 if leg % 2 == 0 else -1.0
+
+
+# heading setpoint (deg from the initial heading) of each leg, the sign alternating
+PROGRAMMES = {
+    'pm20': B.learning_setpoint_deg,
+    'pm30': lambda leg: 30.0 * _sign(leg),
+    'mixed': lambda leg: MIXED_DEG[(leg // 2) % len(MIXED_DEG)] * _sign(leg),
+}
 
 
 def sail(ship: str, programme: str):
@@ -65,7 +63,7 @@ def sail(ship: str, programme: str):
     rows = []
     for k in range(int(B.LEARN_S[ship] / B.DT)):
         rows.append((s.u, s.v, s.r, s.delta))
-        psi_d = math.radians(setpoint_deg(programme, k // half))
+        psi_d = math.radians(PROGRAMMES[programme](k // half))
         run.set_command(pd.command(s.t, s.psi, s.r, psi_d))
         s = run.step()
     X = np.asarray(rows)
@@ -81,7 +79,7 @@ def main(argv=None):
     ap.add_argument('--change-deg', type=float, default=30.0)
     a = ap.parse_args(argv)
     ship = a.ship
-    print(f'load average at the start {"/".join(f"{x:.1f}" for x in os.getloadavg())}')
+    print(f'load average at the start {B.load()}')
     print(
         '\n| programme | seed | rudder beyond 25° | heading after '
         f'{B.OPEN_LOOP_S[ship]:g} s at {B.OPEN_LOOP_RUDDER_DEG[ship]:g}° | MPC settling (s) '
@@ -118,7 +116,7 @@ def main(argv=None):
             f'| {programme} | {B.fmt(float(statistics.median(vals)))} | '
             f'{B.fmt(min(vals))}-{B.fmt(max(vals))} |'
         )
-    print(f'\nload average at the end {"/".join(f"{x:.1f}" for x in os.getloadavg())}')
+    print(f'\nload average at the end {B.load()}')
     print(f'({time.process_time():.0f} s of CPU)')
 
 

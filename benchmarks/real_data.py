@@ -42,9 +42,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from ship_ident import cli  # noqa: E402
+from ship_ident.commands.train import parse_params  # noqa: E402
 from ship_ident.data import read_csv, transitions  # noqa: E402
 from ship_ident.evaluation import evaluate  # noqa: E402
-from ship_ident.commands.train import parse_params  # noqa: E402
 from ship_ident.learning.base import make_method  # noqa: E402
 from ship_ident.reproduction import (  # noqa: E402
     HSVA_TEST_IN_RANGE,
@@ -55,6 +55,7 @@ from ship_ident.reproduction import (  # noqa: E402
 
 METHODS = ('persistence', 'arx', 'poly3', 'rls', 'mlp', 'per-ddpg')
 DETERMINISTIC = ('persistence', 'arx', 'poly3', 'rls')
+AGENTS = ('per-ddpg', 'ddpg')  # name prefixes of the agent family: --steps and --param apply
 
 
 def _extract(bag, out_csv, causal=False):
@@ -131,7 +132,7 @@ def run_one(method, seed, budget_s, train, test, steps=None, hp=None):
     m = make_method(method, seed=seed, **(hp or {}))
     t0 = time.perf_counter()
     kw = {'budget_s': budget_s} if method not in DETERMINISTIC else {}
-    if steps and method.startswith(('per-ddpg', 'ddpg')):
+    if steps and method.startswith(AGENTS):
         kw = {'n_steps': steps}
     m.fit(S, Sn, **kw)
     t_time = time.perf_counter() - t0
@@ -218,7 +219,7 @@ def main(argv=None):
             results[name] = {}
             for method in a.methods:
                 seeds = [0] if method in DETERMINISTIC else list(range(a.seeds))
-                kw = hp if method.startswith('per-ddpg') else {}
+                kw = hp if method.startswith(AGENTS) else {}
                 rows = [
                     run_one(method, s, a.budget_s, train, test, a.steps, kw) for s in seeds
                 ]

@@ -16,7 +16,21 @@ from typing import Dict, List, Tuple
 import numpy as np
 
 HEADS = ('sigmoid_tanh', 'linear')
-ACTIVATIONS = ('relu', 'tanh')  # between the actor's hidden layers
+
+
+def _relu(h: np.ndarray) -> np.ndarray:
+    np.maximum(h, 0.0, out=h)
+    return h
+
+
+def _tanh(h: np.ndarray) -> np.ndarray:
+    np.tanh(h, out=h)
+    return h
+
+
+# between the actor's hidden layers, in place (also the ensemble's stacked forward pass)
+ACTIVATION_FNS = {'relu': _relu, 'tanh': _tanh}
+ACTIVATIONS = tuple(ACTIVATION_FNS)
 
 
 def actor_shapes(n_in: int, n_out: int, hidden: int, n_hidden: int) -> Dict[str, Tuple[int, ...]]:
@@ -89,6 +103,7 @@ class NumpyActor:
                 f'unknown actor activation {activation!r}; choose one of {ACTIVATIONS}'
             )
         self.W, self.b, self.head, self.activation = W, b, head, activation
+        self._act = ACTIVATION_FNS[activation]
 
     @classmethod
     def from_arrays(
@@ -109,10 +124,7 @@ class NumpyActor:
         for i in range(n):
             h = h @ self.W[i]
             h += self.b[i]
-            if self.activation == 'relu':
-                np.maximum(h, 0.0, out=h)
-            else:
-                np.tanh(h, out=h)
+            self._act(h)
         z = h @ self.W[n] + self.b[n]
         if self.head == 'sigmoid_tanh':
             # one tanh call: sigmoid(x) = (1 + tanh(x / 2)) / 2

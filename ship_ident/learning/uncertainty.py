@@ -48,6 +48,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ship_ident.learning.base import Method, MethodError, make_method, method_class
+from ship_ident.learning.numpy_nets import ACTIVATION_FNS
 from ship_ident.learning.scaler import MaxAbsScaler, ScalerError
 
 N_OUT = 3
@@ -123,16 +124,6 @@ class _Stack:
         return z
 
 
-def _relu(h):
-    np.maximum(h, 0.0, out=h)
-    return h
-
-
-def _tanh(h):
-    np.tanh(h, out=h)
-    return h
-
-
 def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
     """Return a :class:`_Stack` of per-ddpg-family or mlp members, or None (generic loop used)."""
     if not members:
@@ -154,7 +145,7 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
         W = [np.stack([a.W[i] for a in acts]) for i in range(len(acts[0].W))]
         b = [np.stack([a.b[i] for a in acts])[:, None, :] for i in range(len(acts[0].W))]
         mul = np.stack([m._out_scale for m in members])[:, None, :] if absolute else None
-        act = _relu if activations.pop() == 'relu' else _tanh
+        act = ACTIVATION_FNS[activations.pop()]
         return _Stack(W, b, act, heads.pop(), mul, residual=not absolute)
     if all(getattr(m, 'name', '') == 'mlp' for m in members):
         from ship_ident.learning.baselines import _activation_np

@@ -270,23 +270,15 @@ def construct(node_class):
     try:
         node.__init__()
     except BaseException:
-        destroy_partial(node)
+        # rclpy's own destroy_node, not a subclass override (which may need attributes the
+        # constructor never set); an error here (Node.__init__ failed before it had a handle) is
+        # dropped: the constructor's exception is the one to report
+        try:
+            Node.destroy_node(node)
+        except Exception:
+            pass
         raise
     return node
-
-
-def destroy_partial(node) -> None:
-    """
-    Destroy the rclpy objects of a node whose constructor raised (no-op if it made none).
-
-    rclpy's own ``Node.destroy_node`` is called, not a subclass override, which may rely on
-    attributes the constructor never set. An error here (e.g. ``Node.__init__`` itself failed
-    before it had a handle) is dropped: the constructor's exception is the one to report.
-    """
-    try:
-        Node.destroy_node(node)
-    except Exception:
-        pass
 
 
 def run(node_name: str, make_node, args=None, finish=None) -> int:
