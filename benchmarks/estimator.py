@@ -2,8 +2,9 @@
 """
 Benchmark: the live estimate (the ``estimator`` node, the player's ``causal:=true``).
 
-1. **Accuracy** after the first 15 s and after the first 5 s (``--after-s``: the first published
-   states are left out, the start-up) against the simulator's truth, on the sample bags of bags/
+1. **Accuracy** after the first 15 s and after the first 5 s of the bag (``--after-s``: the states
+   stamped that long after the truth's first time; the live estimate publishes nothing of its
+   first ``startup_s``, 30 s by default) against the simulator's truth, on the sample bags of bags/
    and on freshly made noisy bags (``make-bag``: the default MEMS-class sensors, and a low-cost
    set: GPS 2.5 m, heading 0.5 deg + 0.5 deg Gauss-Markov, gyro 0.03 deg/s/sqrt(Hz) with a 0.2
    deg/s turn-on bias, accelerometer 0.05 m/s^2, tilt 0.3 deg; the estimator at its defaults,
@@ -11,7 +12,8 @@ Benchmark: the live estimate (the ``estimator`` node, the player's ``causal:=tru
    * the previous causal filter (the forward filter over the whole log with the previous defaults:
      accelerometer 0.02 m/s^2/sqrt(Hz), bias walk 0.002, bias sigma 0.05, gyro bias after 30 s),
      the baseline;
-   * the live estimate at ``output_lag_s`` 0 (forward filter), 1, 2 s (the default) and 5 s;
+   * the live estimate at ``output_lag_s`` 0 (forward filter), 1, 2 s (the default) and 5 s, and
+     at the default lag with ``startup_s`` 0 (everything from the first fix on, as before);
    * the offline smoother (``ship-ident extract``), for reference.
    The low-cost set is also run with the receiver's own velocity (``make-bag
    --gps-velocity-sigma 0.1``, read with ``gps_velocity_topic /gps/fix_velocity``: the live
@@ -81,8 +83,9 @@ def ros_env():
     return env
 
 
-def _after(traj, s=15.0):
-    return traj.slice(int(np.argmax(traj.t >= traj.t[0] + s)))
+def _after(traj, s, t0):
+    """Return the states stamped ``s`` or more after ``t0`` (the bag's start: the truth's)."""
+    return traj.slice(int(np.argmax(traj.t >= t0 + s)))
 
 
 def _lag_s(est, truth):
@@ -165,6 +168,11 @@ def accuracy(seeds, quick, after_s):
         log.settings = dataclasses.replace(base, **PREVIOUS)
         prev = batch_estimate(log, causal=True).traj
         results.append((name, 'previous causal filter', prev, truth))
+        log.settings = dataclasses.replace(base, startup_s=0.0)
+        results.append(
+            (name, f'live, startup_s 0 (lag {base.output_lag_s:g})', live.live_estimate(log).traj,
+             truth)
+        )
         for lag in LAGS:
             log.settings = dataclasses.replace(base, output_lag_s=lag)
             t0 = time.perf_counter()
@@ -186,7 +194,7 @@ def accuracy(seeds, quick, after_s):
         print('|---|---|---|---|---|---|---|')
         worst = {}
         for name, label, tr, truth in results:
-            tr = _after(tr, a)
+            tr = _after(tr, a, truth.t[0])
             e = errors_vs_truth(tr, truth)
             ok = all(e[k] <= v for k, v in TARGET.items())
             print(
@@ -199,7 +207,7 @@ def accuracy(seeds, quick, after_s):
                 w[k] = max(w[k], e[k])
         cells = {}
         for name, label, tr, truth in results:
-            e = errors_vs_truth(_after(tr, a), truth)
+            e = errors_vs_truth(_after(tr, a, truth.t[0]), truth)
             cells[(name, label)] = f'{e["u"]:.3f} / {e["v"]:.3f} / {e["r_deg_s"]:.3f}'
         labels = list(dict.fromkeys(label for _, label, _, _ in results))
         print(f'\n  compact (u m/s / v m/s / r °/s after the first {a:g} s):\n')
@@ -301,6 +309,8 @@ def _feed_once(bag, seconds, bare=False, executor='events', live=True):
         'diagnostics_period_s:=0.5',
         '-p',
         f'executor:={executor}',
+        '-p',
+        'startup_s:=0.0',  # every state of the run measured, the start-up's too
     ]
     if bare:
         node_cmd = [sys.executable, '-c', BARE_NODE, executor]

@@ -856,8 +856,9 @@ def test_demo_on_a_bag_through_the_live_estimator(tmp_path):
     from ship_ident.bagio.estimate import estimate
     from ship_ident.bagio.read import read_sensors
 
-    n_live = len(estimate(read_sensors(bag), causal=True).traj)  # the last output_lag_s not out
-    assert summary['bag'] == str(bag) and summary['samples'] == n_live and n_live > 1200
+    # 124 s less the live estimate's 30 s start-up and its last output_lag_s
+    n_live = len(estimate(read_sensors(bag), causal=True).traj)
+    assert summary['bag'] == str(bag) and summary['samples'] == n_live and n_live > 900
     assert summary['window']['rls']['n'] == 300
     assert summary['horizon']['rls']['h_s'] == pytest.approx(3.0)
     assert summary['holdout_turning_30'] == {}

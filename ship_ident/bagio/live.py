@@ -48,6 +48,10 @@ driven by the IMU's heading, yaw rate and horizontal specific force, updated by 
   again by itself when fixes return), more than ``max_imu_gap_s`` between IMU samples, with a
   rudder reading older than ``max_rudder_age_s``, or with a non-finite value. Nothing is published
   while the IMU is silent (it drives the grid).
+* **Start-up** (``startup_s``): the grid points of the filter's first seconds after the fix that
+  started it (again after a restart) are not published (counted): its velocity starts diffuse and
+  its accelerometer bias at the prior, and over those seconds the estimate wanders within its own
+  (wide) error bars. What is published after them is unchanged by the setting.
 * **Rudder**: the last reading stamped at or before the grid time (``rudder_mode`` 'interp' is
   offline only).
 
@@ -197,6 +201,8 @@ class LiveEstimator:
         self.dt_ns = int(round(NS / s.rate_hz))
         self.lag_ns = int(round(s.output_lag_s * NS))
         self.wait_ns = int(round(s.max_wait_s * NS))
+        self.startup_ns = int(round(s.startup_s * NS))
+        self._startup_end = None  # grid times before this are not published (the start-up)
         self.centred = self.lag_ns >= self.dt_ns // 2
         self.rejected: Counter = Counter()
         self.dropped: Counter = Counter()
@@ -539,6 +545,7 @@ class LiveEstimator:
                 s.accel_bias_sigma,
             )
             self._t_kf = t
+            self._startup_end = t + self.startup_ns
             self._record(t, _FIX, np.eye(6), np.zeros(6), self._kf.P.copy())
             self._next_grid = -(-t // self.dt_ns) * self.dt_ns
             return
@@ -628,6 +635,9 @@ class LiveEstimator:
 
     def _sample(self, j, t, T):
         s = self.s
+        if self._startup_end is not None and t < self._startup_end:
+            self.dropped[f'start-up: the first {s.startup_s:g} s of the filter'] += 1
+            return None
         # validity, as offline: the gaps around t between good fixes, IMU samples; the rudder's age
         prev = nxt = None
         for tf in self._fixes:

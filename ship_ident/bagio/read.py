@@ -115,6 +115,8 @@ class ExtractSettings:
     gps_covariance: str = 'message'  # 'message' (the fix's own covariance when known) | 'fixed'
     output_lag_s: float = 2.0  # live estimate: published this long after its time (fixed lag)
     max_wait_s: float = 0.5  # live estimate: wait at most this for a late GPS or rudder
+    startup_s: float = 30.0  # live estimate: the states of a (re)started filter's first seconds
+    # are not published (its velocity and accelerometer bias are still converging)
     gps_velocity_topic: str = ''  # the receiver's ENU velocity (Doppler); '' = not used
     gps_velocity_sigma: float = 0.1  # m/s per axis, when the message has no usable covariance
 
@@ -146,6 +148,9 @@ class ExtractSettings:
             v = float(getattr(self, name))
             if not (math.isfinite(v) and 0.0 <= v <= 10.0):
                 err.append(f'{name} must be between 0 and 10 s, got {getattr(self, name)!r}')
+        v = float(self.startup_s)
+        if not (math.isfinite(v) and 0.0 <= v <= 600.0):
+            err.append(f'startup_s must be between 0 and 600 s, got {self.startup_s!r}')
         positive = (
             'rate_hz',
             'max_stamp_skew_s',
@@ -239,6 +244,10 @@ SETTING_HELP = {
     'max_wait_s': 'live (causal) estimate: a GPS or rudder stream that has not reported past a '
     'grid time '
     'is waited for at most this long, on the IMU\'s clock (s)',
+    'startup_s': 'live (causal) estimate: the states of the first this many seconds after the '
+    'filter starts (the first fix; again after a restart) are not published, counted: its '
+    'velocity and accelerometer bias are still converging from their priors (0 = publish from '
+    'the start) (s)',
     'gps_velocity_topic': "live (causal) estimate: the GPS receiver's own velocity (Doppler), "
     'ENU, geometry_msgs/TwistWithCovarianceStamped (ublox_gps fix_velocity) or TwistStamped '
     "(nmea_navsat_driver vel), type taken from the topic; '' = not used",
@@ -272,6 +281,7 @@ SETTING_RANGES = {
     'gps_antenna_y_m': (-1000.0, 1000.0),
     'output_lag_s': (0.0, 10.0),
     'max_wait_s': (0.0, 10.0),
+    'startup_s': (0.0, 600.0),
     'gps_velocity_sigma': (0.001, 100.0),
 }
 

@@ -33,8 +33,9 @@ The ship/* topics are the simulator's (types, frames, reliable keep-last 100, pe
 :mod:`ship_ident.ros.conversions`), one sample per grid time (``rate_hz``), stamped with that
 sensor time. The estimate is :class:`ship_ident.bagio.live.LiveEstimator` (the player's
 ``causal: true``): a sample leaves ``output_lag_s`` after its time once the GPS has reported that
-far (at most ``max_wait_s`` more). Every extraction setting of ``ship-ident extract`` is a
-parameter of the same name and default (:mod:`ship_ident.ros.sensor_params`).
+far (at most ``max_wait_s`` more); nothing is published for the first ``startup_s`` (30 s) after
+the first fix, while the filter converges (counted). Every extraction setting of ``ship-ident
+extract`` is a parameter of the same name and default (:mod:`ship_ident.ros.sensor_params`).
 
 Message time: the header stamp (``stamp_source: header``), which must lie within
 ``max_stamp_skew_s`` of the node's clock at reception; a std_msgs/Float64 rudder has no header and
@@ -181,6 +182,7 @@ class EstimatorNode(Node):
         self.get_logger().info(
             f'estimating from {s.gps_topic} + {s.imu_topic} + {s.rudder_topic} '
             f'({p["rudder_type"]}) at {s.rate_hz:g} Hz, published {s.output_lag_s:g} s behind '
+            f'from {s.startup_s:g} s after the first fix '
             f'(GPS antenna at {s.gps_antenna_x_m:g}, {s.gps_antenna_y_m:g} m FLU)'
             + (f', GPS velocity from {s.gps_velocity_topic}' if s.gps_velocity_topic else '')
         )

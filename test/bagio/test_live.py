@@ -52,7 +52,7 @@ def test_lag_zero_is_the_forward_filter(log40):
     """
     log, _ = log40
     log.settings = dataclasses.replace(
-        ExtractSettings(), output_lag_s=0.0, estimate_gyro_bias=False
+        ExtractSettings(), output_lag_s=0.0, estimate_gyro_bias=False, startup_s=0.0
     )
     a = live_estimate(log)
     b = batch_estimate(log, causal=True)
@@ -135,7 +135,7 @@ class _EveryImuStep(LiveEstimator):
 def test_composed_imu_steps_give_the_states_of_step_by_step_entries(log40, lag):
     """Between two entries the IMU steps are pure predictions: one composed entry smooths alike."""
     log, _ = log40
-    log.settings = dataclasses.replace(ExtractSettings(), output_lag_s=lag)
+    log.settings = dataclasses.replace(ExtractSettings(), output_lag_s=lag, startup_s=0.0)
     items = [(k, a) for _, k, a in _items(log)]
     ref_est, est = _EveryImuStep(log.settings), LiveEstimator(log.settings)
     entries = {}
@@ -164,6 +164,30 @@ def test_lag_improves_on_the_forward_filter(log40):
         errs[lag] = errors_vs_truth(tr.slice(int(np.argmax(tr.t >= tr.t[0] + 15.0))), truth)
     assert errs[2.0]['v'] < errs[0.0]['v'] and errs[2.0]['r_deg_s'] < errs[0.0]['r_deg_s']
     assert errs[2.0]['u'] < 0.05 and errs[2.0]['v'] < 0.05
+
+
+def test_startup_states_are_dropped_and_the_rest_unchanged(log40):
+    """
+    The first startup_s after the first fix are not published, counted; the filter is the same.
+
+    So what is published later is exactly what startup_s 0 publishes, and the start-up's errors
+    (velocity and accelerometer bias converging from their priors) are not in the output.
+    """
+    log, truth = log40
+    log.settings = dataclasses.replace(ExtractSettings(), startup_s=0.0)
+    full = live_estimate(log)
+    log.settings = dataclasses.replace(ExtractSettings(), startup_s=20.0)
+    held = live_estimate(log)
+    t_start = int(held.gps_keep_ns[0]) + 20 * NS
+    assert held.grid_ns[0] >= t_start and held.grid_ns[0] - t_start < NS // 10
+    n_early = int(np.sum(full.grid_ns < t_start))
+    assert n_early > 150 and held.dropped['start-up: the first 20 s of the filter'] == n_early
+    assert np.array_equal(held.grid_ns, full.grid_ns[n_early:])
+    for col in ('u', 'v', 'r', 'psi', 'x', 'y', 'delta'):
+        assert np.allclose(getattr(held.traj, col), getattr(full.traj, col)[n_early:], atol=0)
+    e_full = errors_vs_truth(full.traj.slice(int(np.argmax(full.traj.t >= truth.t[0] + 5))), truth)
+    e_held = errors_vs_truth(held.traj, truth)
+    assert e_held['v'] < e_full['v'] and e_held['u'] < e_full['u']
 
 
 def test_gyro_bias_filter_converges_within_seconds():
@@ -207,7 +231,7 @@ def test_live_yaw_rate_is_bias_free_from_the_start(tmp_path):
         str(tmp_path / 'b'),
         sensor_overrides={'gyro_turn_on_bias_dps': 0.5},
     )
-    log = read_sensors(path)
+    log = read_sensors(path, ExtractSettings(startup_s=0.0))  # r from the start
     tr = live_estimate(log).traj
     e = errors_vs_truth(tr.slice(int(np.argmax(tr.t >= tr.t[0] + 5.0))), truth)
     assert e['r_deg_s'] < 0.1

@@ -36,7 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 def clean(tmp_path_factory):
     d = tmp_path_factory.mktemp('clean')
     path, truth, _ = make_bag('usv', 'zigzag', 15.0, None, 60.0, 9, str(d / 'zz60'))
-    return read_sensors(path), truth
+    # published from the first fix on (no start-up hold): these tests are about what follows
+    return read_sensors(path, ExtractSettings(startup_s=0.0)), truth
 
 
 def _events(log):
@@ -370,16 +371,18 @@ def test_bad_gps_velocity_messages_counted_by_reason(tmp_path_factory):
 
 def test_a_diverged_filter_is_not_published_and_restarts(clean):
     """
-    Check that a diverged filter is not published and restarts.
+    Check that a diverged filter is not published and restarts, with a start-up of its own.
 
     Should the filter's state ever become non-finite (simulated by corrupting it at 30 s), that
-    grid point is not published (counted) and the filter starts again at the next fix.
+    grid point is not published (counted) and the filter starts again at the next fix; the
+    restarted filter's first startup_s (here 5 s) are not published either (counted).
     """
     log, _ = clean
-    est = LiveEstimator(log.settings)
+    est = LiveEstimator(dataclasses.replace(log.settings, startup_s=5.0))
     out = []
     t0 = int(log.imu_t[0])
     done = False
+    restart_fix = None
     for t, kind, i in _events(log):
         if not done and (t - t0) / NS > 30.0:
             est._kf.x[2] = math.nan
@@ -387,11 +390,18 @@ def test_a_diverged_filter_is_not_published_and_restarts(clean):
         if kind == 0:
             out += est.imu(t, log.imu_yaw[i], log.imu_wz[i], log.imu_fn[i], log.imu_fe[i])
         elif kind == 1:
+            restarting = done and est._kf is None
             out += est.gps(t, log.gps_lat[i], log.gps_lon[i], log.gps_alt[i])
+            if restarting and est._kf is not None and restart_fix is None:
+                restart_fix = t
         else:
             out += est.rudder(t, log.rudder[i])
     _check_finite_on_grid(est, out)
     assert sum(v for k, v in est.dropped.items() if 'non-finite' in k) >= 1
+    assert restart_fix is not None
+    stamps = np.array([s.t_ns for s in out])
+    assert not np.any((stamps > restart_fix - 2 * NS) & (stamps < restart_fix + 5 * NS))
+    assert est.dropped['start-up: the first 5 s of the filter'] >= 2 * 50 - 2  # at start, restart
     assert sum(1 for s in out if (s.t_ns - t0) / NS > 40) > 150
 
 
@@ -425,7 +435,7 @@ def test_estimator_publishes_nothing_bad_from_bad_content(
         colcon_install,
         tmp_path,
         bag,
-        {'use_sim_time': 'true'},
+        {'use_sim_time': 'true', 'startup_s': '0.0'},
         clock=True,
         timeout=120.0,
         extra=no_fix,
@@ -507,7 +517,7 @@ def test_estimator_counts_bad_gps_velocity_messages(
         colcon_install,
         tmp_path,
         bag,
-        {'max_stamp_skew_s': '1000000000.0', 'gps_velocity_topic': vt},
+        {'max_stamp_skew_s': '1000000000.0', 'gps_velocity_topic': vt, 'startup_s': '0.0'},
         extra=extra,
     )
     v = rec['diag']['values']

@@ -25,7 +25,7 @@ def _ns(sec, nsec):
 def bag_js(tmp_path_factory):
     d = tmp_path_factory.mktemp('bags')
     path, truth, _ = make_bag(
-        'usv', 'zigzag', 15.0, None, 30.0, 7, str(d / 'zz30js'), rudder_type='jointstate'
+        'usv', 'zigzag', 15.0, None, 50.0, 7, str(d / 'zz50js'), rudder_type='jointstate'
     )
     return path
 
@@ -63,6 +63,10 @@ def test_estimator_fed_a_bag_equals_the_players_causal_estimate(
     diag = rec['diag']['values']
     assert int(diag['published']) == len(tr)
     assert int(diag['rejected']) == 0
+    # the default start-up: the first 30 s after the first fix are not published, counted
+    assert int(diag['dropped: start-up: the first 30 s of the filter']) == res.dropped[
+        'start-up: the first 30 s of the filter'
+    ] >= 299
     assert float(diag['innovation_nis_mean']) < 6.0  # consistent fixes: about 2
 
 
@@ -83,9 +87,11 @@ def test_auto_rudder_type(ros_executable, colcon_install, tmp_path, tmp_path_fac
         colcon_install,
         tmp_path,
         bag,
-        {'max_stamp_skew_s': '1000000000.0', 'executor': executor},
+        {'max_stamp_skew_s': '1000000000.0', 'executor': executor, 'startup_s': '0.0'},
     )
-    res = estimate(read_sensors(bag, ExtractSettings(max_stamp_skew_s=1e9)), causal=True)
+    res = estimate(
+        read_sensors(bag, ExtractSettings(max_stamp_skew_s=1e9, startup_s=0.0)), causal=True
+    )
     assert 'subscribed as sensor_msgs/msg/JointState' in log
     assert len(rec['state']) == len(res.traj)
     assert np.allclose([m[3] for m in rec['state']], res.traj.u, atol=1e-9)
@@ -107,16 +113,24 @@ def test_estimator_with_gps_velocity_equals_the_players_causal_estimate(
         rudder_type='jointstate',  # stamped (a Float64 takes the node's clock at reception)
         sensor_overrides={'gps_velocity_sigma': 0.1},
     )
-    settings = ExtractSettings(max_stamp_skew_s=1e9, gps_velocity_topic='/gps/fix_velocity')
+    settings = ExtractSettings(
+        max_stamp_skew_s=1e9, gps_velocity_topic='/gps/fix_velocity', startup_s=0.0
+    )
     res = estimate(read_sensors(bag, settings), causal=True)
-    plain = estimate(read_sensors(bag, ExtractSettings(max_stamp_skew_s=1e9)), causal=True)
+    plain = estimate(
+        read_sensors(bag, ExtractSettings(max_stamp_skew_s=1e9, startup_s=0.0)), causal=True
+    )
     assert not np.allclose(res.traj.u, plain.traj.u, atol=1e-6)  # the velocity is used
     log, rec = feed(
         ros_executable,
         colcon_install,
         tmp_path,
         bag,
-        {'max_stamp_skew_s': '1000000000.0', 'gps_velocity_topic': '/gps/fix_velocity'},
+        {
+            'max_stamp_skew_s': '1000000000.0',
+            'gps_velocity_topic': '/gps/fix_velocity',
+            'startup_s': '0.0',
+        },
     )
     assert 'subscribed as geometry_msgs/msg/TwistWithCovarianceStamped' in log
     st = rec['state']

@@ -134,16 +134,24 @@ def test_player_fast_causal_zero_origin(ros_executable, colcon_install, tmp_path
     Play as fast as possible, causal, from a zero origin.
 
     Rate 0 (as fast as the consumer keeps up), the causal filter, stamps from zero: still exactly
-    the core's causal estimate.
+    the core's causal estimate (published from the first fix: no start-up hold on this 30 s bag).
     """
-    res = extract(bag30, causal=True)
+    from ship_ident.bagio.read import ExtractSettings
+
+    res = extract(bag30, ExtractSettings(startup_s=0.0), causal=True)
     _, rec = _play(
         ros_executable,
         colcon_install,
         tmp_path,
         bag30,
         len(res.traj),
-        {'rate': 0.0, 'causal': True, 'time_origin': 'zero', 'republish_raw': False},
+        {
+            'rate': 0.0,
+            'causal': True,
+            'time_origin': 'zero',
+            'republish_raw': False,
+            'startup_s': 0.0,
+        },
     )
     _check_equals_extract(rec, res, shift_ns=-res.t_origin_ns)
     assert not rec['fix'] and not rec['imu']
@@ -567,8 +575,8 @@ def test_player_causal_with_gps_velocity(
         sensor_overrides={'gps_velocity_sigma': 0.1},
     )
     vt = '/gps/fix_velocity'
-    res = extract(bag, ExtractSettings(gps_velocity_topic=vt), causal=True)
-    plain = extract(bag, causal=True)
+    res = extract(bag, ExtractSettings(gps_velocity_topic=vt, startup_s=0.0), causal=True)
+    plain = extract(bag, ExtractSettings(startup_s=0.0), causal=True)
     assert not np.allclose(res.traj.u, plain.traj.u, atol=1e-6)
     _, rec = _play(
         ros_executable,
@@ -576,7 +584,13 @@ def test_player_causal_with_gps_velocity(
         tmp_path,
         bag,
         len(res.traj),
-        {'rate': 0.0, 'causal': True, 'republish_raw': True, 'gps_velocity_topic': vt},
+        {
+            'rate': 0.0,
+            'causal': True,
+            'republish_raw': True,
+            'gps_velocity_topic': vt,
+            'startup_s': 0.0,
+        },
     )
     _check_equals_extract(rec, res)
     assert len(rec['fix']) == res.counts['gps']  # the raw topics (the velocity's too) replayed
