@@ -467,7 +467,7 @@ def main():
         type=float,
         nargs='+',
         default=[15.0, 5.0],
-        help='RMSE after the first AFTER_S s of the published states (one table each)',
+        help='RMSE of the states stamped AFTER_S s or more into the bag (one table each)',
     )
     ap.add_argument('--repeat', type=int, default=3)
     ap.add_argument('--seconds', type=float, default=38.0, help='bag seconds fed per latency run')
