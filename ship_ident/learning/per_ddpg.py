@@ -53,6 +53,23 @@ from ship_ident.learning.scaler import MaxAbsScaler, ScalerError
 STATE_DIM = 4  # [u, v, r, delta]   (Eq. 6)
 ACTION_DIM = 3  # [u', v', r']       (Eq. 7)
 FORMAT_VERSION = 1
+N_BASE = 10  # terms of the quadratic base model (base_features)
+BASE_RIDGE = 1e-6  # its ridge, per training transition, on the MaxAbs-normalised terms
+
+
+def base_features(s_n: np.ndarray) -> np.ndarray:
+    """
+    Return the base model's terms of normalised states (..., 4) -> (..., N_BASE).
+
+    The state, the second-order terms of the manoeuvring equations (cross-flow drag |v| v, |r| r,
+    the coupling v r, the rudder's u delta and |delta| delta: the modular models' hull and rudder
+    forces, e.g. Yasukawa & Yoshimura 2015, J. Mar. Sci. Technol. 20, Eqs. 10-11 and 31) and 1.
+    """
+    u, v, r, d = s_n[..., 0], s_n[..., 1], s_n[..., 2], s_n[..., 3]
+    return np.stack(
+        [u, v, r, d, np.abs(v) * v, np.abs(r) * r, v * r, u * d, np.abs(d) * d, np.ones_like(u)],
+        axis=-1,
+    )
 
 
 # ================================================================================================
@@ -146,6 +163,10 @@ class Hyperparameters:
     rollout_fraction: float = 0.3  # share of the budget (time or steps) spent on that objective
     max_epochs: Optional[float] = None  # fit(): stop (and end the schedules) after this many
     # passes over the training transitions (updates x batch / transitions), whatever the budget
+    base_terms: str = 'none'  # 'quadratic': an offline fit first fits ridge least squares of the
+    # increment on base_features (the terms of the manoeuvring equations) and the actor learns
+    # what it leaves (its code the remainder in units of the remainder's RMS); the prediction is
+    # the sum. Residual parameterisations only; online (warm-up) fits leave it out
     bc_alpha: Optional[float] = None  # > 0: the actor's loss is TD3+BC's (Fujimoto & Gu 2021,
     # Eq. 3): -alpha Q(s, mu(s)) / mean|Q| + mean (mu(s) - g)^2, g the target code (the action of
     # reward 0); their alpha = 2.5. None: the policy gradient alone (Eq. 12)
@@ -181,6 +202,8 @@ OURS = dataclasses.replace(
     # without it (docs/learner.md "The actor's regression term"); the Mariner's 120 s is ~620
     bc_alpha=0.1,  # TD3+BC's actor loss, mostly the regression: measured on KVLCC2, the USV
     # bags and the Mariner (docs/learner.md "The actor's regression term")
+    base_terms='quadratic',  # KVLCC2 one step 0.57 -> 0.60, better at every horizon on the
+    # smoothed USV bags (docs/learner.md "A least-squares base under the actor")
 )
 
 
@@ -223,6 +246,7 @@ class PerDdpg(Method):
         self._fraction = 0.0  # schedule position in [0, 1]
         self._out_scale = None
         self.shrink = np.ones(ACTION_DIM)  # held-out shrinkage of the increment toward persistence
+        self.base_W: Optional[np.ndarray] = None  # (N_BASE, 3): the base model, normalised units
         if hp.scale is not None:
             self.scaler = MaxAbsScaler(np.asarray(hp.scale, dtype=float))
         if hp.sigma_delta is not None:
@@ -306,6 +330,7 @@ class PerDdpg(Method):
             'lr_schedule': ('constant', 'cosine'),
             'predict_with': ('online', 'target'),
             'per_normalise': ('buffer', 'batch'),
+            'base_terms': ('none', 'quadratic'),
         }
         for k, ok in choices.items():
             if getattr(hp, k) not in ok:
@@ -338,6 +363,10 @@ class PerDdpg(Method):
                 )
         if hp.rollout_steps and hp.parameterisation == 'absolute':
             raise MethodError(f'{self.name}: rollout_steps needs a residual parameterisation')
+        if hp.base_terms != 'none' and hp.parameterisation == 'absolute':
+            raise MethodError(f'{self.name}: base_terms needs a residual parameterisation')
+        if hp.base_terms != 'none' and hp.rollout_steps:
+            raise MethodError(f'{self.name}: base_terms and rollout_steps do not go together')
         positive = (
             'hidden',
             'actor_hidden_layers',
@@ -398,20 +427,28 @@ class PerDdpg(Method):
     #   absolute:        c = a (normalised next state),   g = s'
     #   residual:        c = a - s,                        g = s' - s
     #   scaled_residual: c = (a - s) / sigma_delta,        g = (s' - s) / sigma_delta
+    # With a base model b(s) (base_terms), a - s and s' - s are taken less b(s) in the residuals.
+    def _base(self, s_n: np.ndarray) -> np.ndarray:
+        """Return the base model's increment (normalised units), 0 without one."""
+        if self.base_W is None:
+            return 0.0
+        return base_features(s_n) @ self.base_W
+
     def _target_code(self, s_n: np.ndarray, sn_n: np.ndarray) -> np.ndarray:
         p = self.hp.parameterisation
         if p == 'absolute':
             return sn_n[..., :ACTION_DIM]
-        d = sn_n[..., :ACTION_DIM] - s_n[..., :ACTION_DIM]
+        d = sn_n[..., :ACTION_DIM] - s_n[..., :ACTION_DIM] - self._base(s_n)
         return d / self.sigma_delta if p == 'scaled_residual' else d
 
     def _decode(self, s_n: np.ndarray, c: np.ndarray) -> np.ndarray:
         p = self.hp.parameterisation
         if p == 'absolute':
             return c
+        base = s_n[..., :ACTION_DIM] + self._base(s_n)
         if p == 'scaled_residual':
-            return s_n[..., :ACTION_DIM] + self.sigma_delta * c
-        return s_n[..., :ACTION_DIM] + c
+            return base + self.sigma_delta * c
+        return base + c
 
     @staticmethod
     def reward(code: np.ndarray, target_code: np.ndarray) -> np.ndarray:
@@ -450,10 +487,19 @@ class PerDdpg(Method):
                 self.scaler.scale = np.maximum(
                     np.max(np.abs(S), axis=0) * hp.scale_margin, np.asarray(hp.min_scale)
                 )
+        s_n = self.scaler.transform(S)
+        d = self.scaler.transform(S_next[:, :ACTION_DIM]) - s_n[:, :ACTION_DIM]
+        self.base_W = None
+        if hp.base_terms == 'quadratic' and not online:
+            F = base_features(s_n)
+            A = F.T @ F + BASE_RIDGE * F.shape[0] * np.eye(N_BASE)
+            # float32 as it is saved, so that a reloaded model predicts the same
+            W = np.linalg.solve(A, F.T @ d).astype(np.float32).astype(float)
+            if not np.all(np.isfinite(W)):
+                raise MethodError(f'{self.name}: the base model could not be fitted')
+            self.base_W = W
+            d = d - F @ W
         if hp.sigma_delta is None:
-            d = self.scaler.transform(S_next[:, :ACTION_DIM]) - self.scaler.transform(
-                S[:, :ACTION_DIM]
-            )
             floor = hp.online_sigma_delta_floor if online else hp.sigma_delta_floor
             self.sigma_delta = np.maximum(np.sqrt(np.mean(d**2, axis=0)), floor)
         self._out_scale = self.scaler.scale[:ACTION_DIM].copy()
@@ -959,6 +1005,11 @@ class PerDdpg(Method):
             self._si_actor = fast
         return self._si_actor
 
+    def _base_si(self, s: np.ndarray) -> np.ndarray:
+        """Return the base model's increment of SI states, shrunk as the prediction is (SI)."""
+        mul = self._out_scale * self.shrink
+        return (base_features(s / self.scaler.scale) @ self.base_W) * mul
+
     def predict(self, s: np.ndarray) -> np.ndarray:
         if self._out_scale is None or self.sigma_delta is None:
             raise MethodError(f'{self.name}: predict() before the model was fitted or warmed up')
@@ -968,6 +1019,8 @@ class PerDdpg(Method):
                 f'{self.name}: predict() takes a state (4,) or a batch (N, 4), got shape {s.shape}'
             )
         z = self._si_predictor()(s)
+        if self.base_W is not None:
+            z += self._base_si(s)
         if self.hp.parameterisation == 'absolute':
             z = z * self._out_scale
             if np.any(self.shrink != 1.0):
@@ -999,12 +1052,13 @@ class PerDdpg(Method):
             'input_names': ['u', 'v', 'r', 'delta'],
             'output_names': ['u', 'v', 'r'],
         }
+        base = {} if self.base_W is None else {'base.W': self.base_W.astype(np.float32)}
         if self._nets is None and self._arrays is not None:  # loaded, never trained here
-            return config, {k: v.copy() for k, v in self._arrays.items()}
+            return config, dict({k: v.copy() for k, v in self._arrays.items()}, **base)
         from ship_ident.learning.networks import state_arrays
 
         nets = self._torch_nets()
-        tensors = {}
+        tensors = dict(base)
         for k in self._NETS:
             tensors.update(state_arrays(nets[k], k))
         return config, tensors
@@ -1025,6 +1079,8 @@ class PerDdpg(Method):
         hp = config.get('hyperparameters')
         if not isinstance(hp, dict):
             raise MethodError(f'{cls.name}: model config lacks its hyperparameters')
+        hp = dict(hp)
+        hp.setdefault('base_terms', 'none')  # saved before the base model existed
         try:
             obj = cls(seed=int(config.get('seed', 0)), **hp)
         except TypeError as exc:
@@ -1061,7 +1117,20 @@ class PerDdpg(Method):
         shapes['target_actor'], shapes['target_critic'] = shapes['actor'], shapes['critic']
         problems = [p for k in cls._NETS for p in check_arrays(tensors, k, shapes[k])]
         expected = {f'{k}.{n}' for k in cls._NETS for n in shapes[k]}
-        extra = sorted(set(tensors) - expected)
+        if obj.hp.base_terms != 'none':
+            W = tensors.get('base.W')
+            if W is None:
+                problems.append(f'base_terms {obj.hp.base_terms!r} but no base.W tensor')
+            else:
+                W = np.asarray(W, dtype=float)
+                if W.shape != (N_BASE, ACTION_DIM) or not np.all(np.isfinite(W)):
+                    problems.append(
+                        f'base.W must be {N_BASE} x {ACTION_DIM} finite numbers, got shape '
+                        f'{W.shape}'
+                    )
+                else:
+                    obj.base_W = W.copy()
+        extra = sorted(set(tensors) - expected - {'base.W'})
         if extra:
             problems.append(f'unexpected tensor(s) {", ".join(extra[:5])}')
         if problems:

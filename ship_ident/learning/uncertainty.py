@@ -86,10 +86,13 @@ class _Stack:
     All members' forward passes as one batched NumPy computation (K, N, 3).
 
     Layers ``W[l]`` (K, in, out), ``b[l]`` (K, 1, out), an activation between layers, an optional
-    sigmoid/tanh head, an output factor ``mul`` (K, 1, 3) or None and ``residual`` (add s[:3]).
+    sigmoid/tanh head, an output factor ``mul`` (K, 1, 3) or None and ``residual`` (add s[:3]);
+    ``base`` None or the members' least-squares base models (per_ddpg ``base_terms``): a tuple of
+    the inverse input scales (K, 1, 4), the coefficients (K, N_BASE, 3) and the output factors
+    (K, 1, 3), added to the output.
     """
 
-    def __init__(self, W, b, act, head, mul, residual):
+    def __init__(self, W, b, act, head, mul, residual, base=None):
         self.W, self.b, self.act, self.head, self.mul, self.residual = (
             W,
             b,
@@ -98,6 +101,7 @@ class _Stack:
             mul,
             residual,
         )
+        self.base = base
 
     def __call__(self, x2: np.ndarray) -> np.ndarray:
         """
@@ -119,6 +123,11 @@ class _Stack:
             z[..., 0] = 0.5 * (1.0 + z[..., 0])
         if self.mul is not None:
             z *= self.mul
+        if self.base is not None:
+            from ship_ident.learning.per_ddpg import base_features
+
+            inv, Wb, mb = self.base
+            z += np.matmul(base_features(x2 * inv), Wb) * mb
         if self.residual:
             z += x2[..., :N_OUT]
         return z
@@ -146,7 +155,21 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
         b = [np.stack([a.b[i] for a in acts])[:, None, :] for i in range(len(acts[0].W))]
         mul = np.stack([m._out_scale for m in members])[:, None, :] if absolute else None
         act = ACTIVATION_FNS[activations.pop()]
-        return _Stack(W, b, act, heads.pop(), mul, residual=not absolute)
+        base = None
+        if any(getattr(m, 'base_W', None) is not None for m in members):
+            from ship_ident.learning.per_ddpg import ACTION_DIM, N_BASE
+
+            base = (
+                np.stack([1.0 / m.scaler.scale for m in members])[:, None, :],
+                np.stack(
+                    [
+                        m.base_W if m.base_W is not None else np.zeros((N_BASE, ACTION_DIM))
+                        for m in members
+                    ]
+                ),
+                np.stack([m._out_scale * m.shrink for m in members])[:, None, :],
+            )
+        return _Stack(W, b, act, heads.pop(), mul, residual=not absolute, base=base)
     if all(getattr(m, 'name', '') == 'mlp' for m in members):
         from ship_ident.learning.baselines import _activation_np
 

@@ -87,7 +87,7 @@ def test_reward_sign():
 
 def test_scaled_residual_codes_and_reward_units():
     S, Sn = linear_system(400)
-    m = make_method('per-ddpg', seed=0)
+    m = make_method('per-ddpg', seed=0, base_terms='none')
     m._fit_normalisation(S, Sn, online=False)
     s_n, sn_n = m.scaler.transform(S), m.scaler.transform(Sn[:, :3])
     g = m._target_code(s_n, sn_n)
@@ -252,7 +252,7 @@ def test_regression_term_is_in_the_actor_step():
     S, Sn = linear_system(500)
     preds = {}
     for alpha in (None, 0.1):
-        m = make_method('per-ddpg', seed=5, bc_alpha=alpha)
+        m = make_method('per-ddpg', seed=5, bc_alpha=alpha, base_terms='none')  # the actor alone
         m.fit(S, Sn, n_steps=30)
         preds[alpha] = m.predict(S)
     assert not np.array_equal(preds[None], preds[0.1])
@@ -347,7 +347,8 @@ def test_save_load_round_trip(name):
 
 def test_tanh_actor_trains_saves_and_loads_without_torch_on_the_serving_side():
     S, Sn = linear_system(400)
-    m = make_method('per-ddpg', seed=2, actor_activation='tanh')
+    # (no base model: on this linear system it would leave the actor nothing to add)
+    m = make_method('per-ddpg', seed=2, actor_activation='tanh', base_terms='none')
     m.fit(S, Sn, n_steps=20)
     assert isinstance(m.actor.body[1], torch.nn.Tanh)
     config, tensors = m.get_state()
@@ -355,7 +356,7 @@ def test_tanh_actor_trains_saves_and_loads_without_torch_on_the_serving_side():
     assert m2.hp.actor_activation == 'tanh'
     np.testing.assert_allclose(m2.predict(S), m.predict(S), rtol=1e-6, atol=1e-9)
     assert m2._nets is None  # the loaded model predicted with the NumPy actor
-    relu = make_method('per-ddpg', seed=2)
+    relu = make_method('per-ddpg', seed=2, base_terms='none')
     relu.fit(S, Sn, n_steps=20)
     assert not np.allclose(relu.predict(S), m.predict(S))
     # a model file from before the option (no actor_activation in its hyperparameters): ReLU
@@ -412,3 +413,99 @@ def test_hyperparameters_are_one_dataclass_with_sources():
         'noise_sigma',
     } <= fields
     assert OURS.per and OURS.predict_with in ('online', 'target')
+
+
+def _quadratic_system(n=1500, seed=3, noise=0.0):
+    """Increments made of the base model's own terms (a known W) plus a term it lacks (r^3)."""
+    from ship_ident.learning.per_ddpg import base_features
+
+    rng = np.random.default_rng(seed)
+    x = np.zeros((n, 4))
+    x[0, 0] = 1.0
+    W = np.zeros((10, 3))
+    W[0, 0], W[9, 0], W[7, 0] = -0.01, 0.01, -0.002  # u: relaxes to 1, slows with the rudder
+    W[1, 1], W[2, 1], W[4, 1] = -0.05, 0.01, -0.02
+    W[2, 2], W[3, 2], W[8, 2], W[6, 2] = -0.05, -0.01, 0.004, 0.003
+    d = 0.0
+    for k in range(n - 1):
+        if k % 80 == 0:
+            d = rng.uniform(-0.6, 0.6)
+        x[k, 3] = d
+        inc = base_features(x[k]) @ W
+        inc[2] += 0.02 * x[k, 2] ** 3
+        x[k + 1, :3] = x[k, :3] + inc + noise * rng.normal(size=3) * [1e-4, 1e-4, 1e-4]
+    x[-1, 3] = d
+    return x[:-1], x[1:], W
+
+
+def test_base_model_is_least_squares_and_the_actor_learns_the_rest():
+    """
+    base_terms 'quadratic': the ridge fit of the increment on the base terms, then the actor.
+
+    On a system built from those terms (plus one they lack), the fitted base is the ridge least
+    squares solution on the training part, the target codes are the remainder in units of its
+    RMS, decode inverts them, and predict() (SI, the folded fast path) equals the normalised path.
+    """
+    from ship_ident.learning.per_ddpg import BASE_RIDGE, base_features
+
+    S, Sn, _ = _quadratic_system()
+    m = make_method('per-ddpg', seed=0, holdout_fraction=0.0, shrink=False, select_steps=0)
+    assert m.hp.base_terms == 'quadratic' and FAITHFUL.base_terms == 'none'
+    m._fit_normalisation(S, Sn, online=False)
+    s_n, sn_n = m.scaler.transform(S), m.scaler.transform(Sn[:, :3])
+    F = base_features(s_n)
+    ref = np.linalg.solve(F.T @ F + BASE_RIDGE * len(F) * np.eye(10), F.T @ (sn_n - s_n[:, :3]))
+    np.testing.assert_allclose(m.base_W, ref, rtol=1e-5, atol=1e-7)
+    g = m._target_code(s_n, sn_n)
+    assert np.allclose(np.sqrt(np.mean(g**2, axis=0)), 1.0)
+    assert np.allclose(m._decode(s_n, g), sn_n)
+    rest = sn_n - s_n[:, :3] - F @ m.base_W
+    assert np.allclose(m.sigma_delta, np.sqrt(np.mean(rest**2, axis=0)))
+    m.fit(S, Sn, n_steps=300)
+    np.testing.assert_allclose(
+        m.predict(S), m._predict_normalised(m.scaler.transform(S)) * m._out_scale, rtol=1e-9
+    )
+    # the base explains most of the increments; with the actor the one-step error is smaller
+    e_base = np.sqrt(np.mean((sn_n - s_n[:, :3] - F @ m.base_W) ** 2))
+    e_pers = np.sqrt(np.mean((sn_n - s_n[:, :3]) ** 2))
+    assert e_base < 0.3 * e_pers
+    # online (warm-up) the agent has no base; the faithful agent never
+    on = make_method('per-ddpg', seed=0, warmup=200)
+    for i in range(250):
+        on.observe(S[i], Sn[i])
+    assert on.base_W is None
+    with pytest.raises(MethodError, match='residual parameterisation'):
+        make_method('per-ddpg', parameterisation='absolute', actor_head='sigmoid_tanh')
+    with pytest.raises(MethodError, match='base_terms must be one of'):
+        make_method('per-ddpg', base_terms='cubic')
+
+
+def test_base_model_saved_and_reloaded_and_old_files_load_without_it():
+    S, Sn, _ = _quadratic_system(600, seed=4, noise=1.0)
+    m = make_method('per-ddpg', seed=1)
+    m.fit(S, Sn, n_steps=40)
+    assert m.base_W is not None
+    config, tensors = m.get_state()
+    assert tensors['base.W'].shape == (10, 3) and tensors['base.W'].dtype == np.float32
+    cfg = json.loads(json.dumps(config))
+    m2 = method_class('per-ddpg').from_state(cfg, tensors)
+    np.testing.assert_array_equal(m2.base_W, m.base_W)
+    np.testing.assert_allclose(m2.predict(S), m.predict(S), rtol=1e-6, atol=1e-9)
+    assert m2._nets is None
+    # a model file from before the base model: no base_terms, no base.W; it loads without one
+    ref = make_method('per-ddpg', seed=1, base_terms='none')
+    ref.fit(S, Sn, n_steps=40)
+    old_cfg, old_t = ref.get_state()
+    old_cfg = json.loads(json.dumps(old_cfg))
+    del old_cfg['hyperparameters']['base_terms']
+    old = method_class('per-ddpg').from_state(old_cfg, old_t)
+    assert old.hp.base_terms == 'none' and old.base_W is None
+    np.testing.assert_allclose(old.predict(S), ref.predict(S), rtol=1e-6, atol=1e-9)
+    # a broken base is refused with a clear error
+    for bad in (
+        {k: v for k, v in tensors.items() if k != 'base.W'},
+        dict(tensors, **{'base.W': np.zeros((9, 3), np.float32)}),
+        dict(tensors, **{'base.W': np.full((10, 3), np.nan, np.float32)}),
+    ):
+        with pytest.raises(MethodError, match='base'):
+            method_class('per-ddpg').from_state(cfg, bad)
