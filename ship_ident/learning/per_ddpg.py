@@ -1048,6 +1048,7 @@ class PerDdpg(Method):
             'sigma_delta': [float(x) for x in self.sigma_delta],
             'steps': int(self.steps),
             'shrink': [float(x) for x in self.shrink],
+            'base': self.base_W is not None,  # an offline fit's base model (tensor base.W)
             'n_observed': int(self.n_observed),
             'input_names': ['u', 'v', 'r', 'delta'],
             'output_names': ['u', 'v', 'r'],
@@ -1117,10 +1118,13 @@ class PerDdpg(Method):
         shapes['target_actor'], shapes['target_critic'] = shapes['actor'], shapes['critic']
         problems = [p for k in cls._NETS for p in check_arrays(tensors, k, shapes[k])]
         expected = {f'{k}.{n}' for k in cls._NETS for n in shapes[k]}
-        if obj.hp.base_terms != 'none':
+        has_base = config.get('base', False)  # older models: none
+        if not isinstance(has_base, bool):
+            problems.append(f'config base must be true or false, got {has_base!r:.40}')
+        elif has_base:
             W = tensors.get('base.W')
             if W is None:
-                problems.append(f'base_terms {obj.hp.base_terms!r} but no base.W tensor')
+                problems.append('config base is true but there is no base.W tensor')
             else:
                 W = np.asarray(W, dtype=float)
                 if W.shape != (N_BASE, ACTION_DIM) or not np.all(np.isfinite(W)):
@@ -1130,7 +1134,7 @@ class PerDdpg(Method):
                     )
                 else:
                     obj.base_W = W.copy()
-        extra = sorted(set(tensors) - expected - {'base.W'})
+        extra = sorted(set(tensors) - expected - ({'base.W'} if has_base is True else set()))
         if extra:
             problems.append(f'unexpected tensor(s) {", ".join(extra[:5])}')
         if problems:

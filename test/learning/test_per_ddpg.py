@@ -474,6 +474,12 @@ def test_base_model_is_least_squares_and_the_actor_learns_the_rest():
     for i in range(250):
         on.observe(S[i], Sn[i])
     assert on.base_W is None
+    on.update(3)  # what the identifier's training worker hands back: no base in it
+    c, t = on.get_state()
+    assert c['base'] is False and 'base.W' not in t
+    back = method_class('per-ddpg').from_state(json.loads(json.dumps(c)), t)
+    assert back.base_W is None
+    np.testing.assert_allclose(back.predict(S[:50]), on.predict(S[:50]), rtol=1e-6, atol=1e-9)
     with pytest.raises(MethodError, match='residual parameterisation'):
         make_method('per-ddpg', parameterisation='absolute', actor_head='sigmoid_tanh')
     with pytest.raises(MethodError, match='base_terms must be one of'):
@@ -502,6 +508,10 @@ def test_base_model_saved_and_reloaded_and_old_files_load_without_it():
     assert old.hp.base_terms == 'none' and old.base_W is None
     np.testing.assert_allclose(old.predict(S), ref.predict(S), rtol=1e-6, atol=1e-9)
     # a broken base is refused with a clear error
+    with pytest.raises(MethodError, match='unexpected tensor'):
+        method_class('per-ddpg').from_state(dict(cfg, base=False), tensors)
+    with pytest.raises(MethodError, match='config base must be true or false'):
+        method_class('per-ddpg').from_state(dict(cfg, base='yes'), tensors)
     for bad in (
         {k: v for k, v in tensors.items() if k != 'base.W'},
         dict(tensors, **{'base.W': np.zeros((9, 3), np.float32)}),
