@@ -59,21 +59,39 @@ BASE_RIDGE = 1e-6  # its ridge, per training transition, on the MaxAbs-normalise
 
 def base_features(s_n: np.ndarray) -> np.ndarray:
     """
-    Return the base model's terms of normalised states (..., 4) -> (..., N_BASE).
+    Return the base model's terms of states (..., 4) -> (..., N_BASE).
 
     The state, the second-order terms of the manoeuvring equations (cross-flow drag |v| v, |r| r,
     the coupling v r, the rudder's u delta and |delta| delta: the modular models' hull and rudder
     forces, e.g. Yasukawa & Yoshimura 2015, J. Mar. Sci. Technol. 20, Eqs. 10-11 and 31) and 1.
+    One state (shape (4,)) takes a scalar path: it is what a single prediction costs.
     """
-    u, v, r, d = s_n[..., 0], s_n[..., 1], s_n[..., 2], s_n[..., 3]
-    return np.stack(
-        [u, v, r, d, np.abs(v) * v, np.abs(r) * r, v * r, u * d, np.abs(d) * d, np.ones_like(u)],
-        axis=-1,
-    )
+    if s_n.ndim == 1:
+        u, v, r, d = s_n.tolist()
+        return np.array((u, v, r, d, abs(v) * v, abs(r) * r, v * r, u * d, abs(d) * d, 1.0))
+    out = np.empty(s_n.shape[:-1] + (N_BASE,))
+    out[..., :4] = s_n
+    v, r, d = s_n[..., 1], s_n[..., 2], s_n[..., 3]
+    out[..., 4] = np.abs(v) * v
+    out[..., 5] = np.abs(r) * r
+    out[..., 6] = v * r
+    out[..., 7] = s_n[..., 0] * d
+    out[..., 8] = np.abs(d) * d
+    out[..., 9] = 1.0
+    return out
 
 
-# ================================================================================================
-# Hyperparameters: every one in one place, with its value and its source.
+def base_si_coefficients(base_W: np.ndarray, scale: np.ndarray, out_mul: np.ndarray) -> np.ndarray:
+    """
+    Return the base's coefficients on SI terms: base_features(s) @ C = (b(s / scale)) * out_mul.
+
+    The terms are products of at most two state components, so the MaxAbs scale folds into C.
+    """
+    su, sv, sr, sd = (float(x) for x in scale)
+    f = np.array((su, sv, sr, sd, sv * sv, sr * sr, sv * sr, su * sd, sd * sd, 1.0))
+    return base_W / f[:, None] * np.asarray(out_mul, dtype=float)[None, :]
+
+
 # ================================================================================================
 @dataclass
 class Hyperparameters:
@@ -247,6 +265,7 @@ class PerDdpg(Method):
         self._out_scale = None
         self.shrink = np.ones(ACTION_DIM)  # held-out shrinkage of the increment toward persistence
         self.base_W: Optional[np.ndarray] = None  # (N_BASE, 3): the base model, normalised units
+        self._base_si_W: Optional[np.ndarray] = None  # ... on SI terms, as predict() uses it
         if hp.scale is not None:
             self.scaler = MaxAbsScaler(np.asarray(hp.scale, dtype=float))
         if hp.sigma_delta is not None:
@@ -1002,13 +1021,17 @@ class PerDdpg(Method):
                 c = c * self.shrink
                 fast.W[-1] = npa.W[-1] * c[None, :]
                 fast.b[-1] = npa.b[-1] * c
+            if self.base_W is not None:
+                self._base_si_W = base_si_coefficients(
+                    self.base_W, self.scaler.scale, self._out_scale * self.shrink
+                )
             self._si_actor = fast
         return self._si_actor
 
     def _base_si(self, s: np.ndarray) -> np.ndarray:
         """Return the base model's increment of SI states, shrunk as the prediction is (SI)."""
-        mul = self._out_scale * self.shrink
-        return (base_features(s / self.scaler.scale) @ self.base_W) * mul
+        self._si_predictor()  # (re)builds the folded coefficients with the fast actor
+        return base_features(s) @ self._base_si_W
 
     def predict(self, s: np.ndarray) -> np.ndarray:
         if self._out_scale is None or self.sigma_delta is None:

@@ -87,9 +87,8 @@ class _Stack:
 
     Layers ``W[l]`` (K, in, out), ``b[l]`` (K, 1, out), an activation between layers, an optional
     sigmoid/tanh head, an output factor ``mul`` (K, 1, 3) or None and ``residual`` (add s[:3]);
-    ``base`` None or the members' least-squares base models (per_ddpg ``base_terms``): a tuple of
-    the inverse input scales (K, 1, 4), the coefficients (K, N_BASE, 3) and the output factors
-    (K, 1, 3), added to the output.
+    ``base`` None or the members' least-squares base models (per_ddpg ``base_terms``): their
+    coefficients on the SI terms (K, N_BASE, 3), the scales folded in; added to the output.
     """
 
     def __init__(self, W, b, act, head, mul, residual, base=None):
@@ -126,8 +125,9 @@ class _Stack:
         if self.base is not None:
             from ship_ident.learning.per_ddpg import base_features
 
-            inv, Wb, mb = self.base
-            z += np.matmul(base_features(x2 * inv), Wb) * mb
+            one = x2.ndim == 2 and len(x2) == 1  # a single state: the scalar path
+            f = base_features(x2[0])[None, :] if one else base_features(x2)
+            z += np.matmul(f, self.base)
         if self.residual:
             z += x2[..., :N_OUT]
         return z
@@ -157,17 +157,15 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
         act = ACTIVATION_FNS[activations.pop()]
         base = None
         if any(getattr(m, 'base_W', None) is not None for m in members):
-            from ship_ident.learning.per_ddpg import ACTION_DIM, N_BASE
+            from ship_ident.learning.per_ddpg import ACTION_DIM, N_BASE, base_si_coefficients
 
-            base = (
-                np.stack([1.0 / m.scaler.scale for m in members])[:, None, :],
-                np.stack(
-                    [
-                        m.base_W if m.base_W is not None else np.zeros((N_BASE, ACTION_DIM))
-                        for m in members
-                    ]
-                ),
-                np.stack([m._out_scale * m.shrink for m in members])[:, None, :],
+            base = np.stack(
+                [
+                    base_si_coefficients(m.base_W, m.scaler.scale, m._out_scale * m.shrink)
+                    if m.base_W is not None
+                    else np.zeros((N_BASE, ACTION_DIM))
+                    for m in members
+                ]
             )
         return _Stack(W, b, act, heads.pop(), mul, residual=not absolute, base=base)
     if all(getattr(m, 'name', '') == 'mlp' for m in members):

@@ -177,8 +177,11 @@ def test_ensemble_of_per_ddpg_stacked_equals_its_members(activation):
     e.fit(S, Sn, budget_s=60.0)  # equality of two ways to evaluate, not skill
     Z = e.member_predictions(S[:100])
     assert e._stack is not None and e._stack.act.__name__ == f'_{activation}'  # the stacked path
+    assert e._stack.base is not None  # the members' least-squares bases (base_terms default)
     loop = np.stack([m.predict(S[:100]) for m in e.members])
     np.testing.assert_allclose(Z, loop, rtol=1e-9, atol=1e-12)
+    one = np.stack([m.predict(S[7]) for m in e.members])  # a single state: the scalar path
+    np.testing.assert_allclose(e.member_predictions(S[7:8])[:, 0], one, rtol=1e-9, atol=1e-12)
     m1, c1 = e.predict_dist(S[0])
     mb, cb = e.predict_dist(S[:3])
     np.testing.assert_allclose(m1, mb[0], rtol=1e-12)
