@@ -20,7 +20,10 @@ Registered methods (all one agent, :class:`PerDdpg`, configured by :class:`Hyper
     holds the whole history (1e6), every update draws fresh exploratory actions for the sampled
     states and recomputes their reward (the action does not change the next state, so the reward
     of any action on a stored transition is known), the learning rates decay by a cosine over the
-    training budget, and predictions use the (slowly averaged) target actor.
+    training budget, and predictions use the (slowly averaged) target actor. An offline fit first
+    fits a ridge least-squares base b(s) on the manoeuvring equations' quadratic terms
+    (:func:`base_features`, ``base_terms``), and the actor learns what it leaves:
+    ``a = s + b(s) + sigma_delta * f(s)``, ``sigma_delta`` the RMS of that remainder.
 
 ``ddpg``
     ``per-ddpg`` with uniform replay (the PER ablation in our configuration).
@@ -92,6 +95,8 @@ def base_si_coefficients(base_W: np.ndarray, scale: np.ndarray, out_mul: np.ndar
     return base_W / f[:, None] * np.asarray(out_mul, dtype=float)[None, :]
 
 
+# ================================================================================================
+# Hyperparameters: every one in one place, with its value and its source.
 # ================================================================================================
 @dataclass
 class Hyperparameters:
