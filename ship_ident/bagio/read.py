@@ -144,13 +144,13 @@ class ExtractSettings:
             err.append(f"rudder_mode must be 'hold' or 'interp', got {self.rudder_mode!r}")
         if self.gps_covariance not in ('message', 'fixed'):
             err.append(f"gps_covariance must be 'message' or 'fixed', got {self.gps_covariance!r}")
-        for name in ('output_lag_s', 'max_wait_s'):
+        for name in ('output_lag_s', 'max_wait_s', 'startup_s'):
             v = float(getattr(self, name))
-            if not (math.isfinite(v) and 0.0 <= v <= 10.0):
-                err.append(f'{name} must be between 0 and 10 s, got {getattr(self, name)!r}')
-        v = float(self.startup_s)
-        if not (math.isfinite(v) and 0.0 <= v <= 600.0):
-            err.append(f'startup_s must be between 0 and 600 s, got {self.startup_s!r}')
+            lo, hi = SETTING_RANGES[name]
+            if not (math.isfinite(v) and lo <= v <= hi):
+                err.append(
+                    f'{name} must be between {lo:g} and {hi:g} s, got {getattr(self, name)!r}'
+                )
         positive = (
             'rate_hz',
             'max_stamp_skew_s',

@@ -69,9 +69,10 @@ def base_features(s_n: np.ndarray) -> np.ndarray:
     forces, e.g. Yasukawa & Yoshimura 2015, J. Mar. Sci. Technol. 20, Eqs. 10-11 and 31) and 1.
     One state (shape (4,)) takes a scalar path: it is what a single prediction costs.
     """
-    if s_n.ndim == 1:
-        u, v, r, d = s_n.tolist()
-        return np.array((u, v, r, d, abs(v) * v, abs(r) * r, v * r, u * d, abs(d) * d, 1.0))
+    if s_n.size == 4:  # one state, (4,) or (1, 4)
+        u, v, r, d = s_n.ravel().tolist()
+        f = np.array((u, v, r, d, abs(v) * v, abs(r) * r, v * r, u * d, abs(d) * d, 1.0))
+        return f.reshape(s_n.shape[:-1] + (N_BASE,))
     out = np.empty(s_n.shape[:-1] + (N_BASE,))
     out[..., :4] = s_n
     v, r, d = s_n[..., 1], s_n[..., 2], s_n[..., 3]
@@ -1026,17 +1027,15 @@ class PerDdpg(Method):
                 c = c * self.shrink
                 fast.W[-1] = npa.W[-1] * c[None, :]
                 fast.b[-1] = npa.b[-1] * c
-            if self.base_W is not None:
-                self._base_si_W = base_si_coefficients(
+            self._base_si_W = (
+                None
+                if self.base_W is None
+                else base_si_coefficients(
                     self.base_W, self.scaler.scale, self._out_scale * self.shrink
                 )
+            )
             self._si_actor = fast
         return self._si_actor
-
-    def _base_si(self, s: np.ndarray) -> np.ndarray:
-        """Return the base model's increment of SI states, shrunk as the prediction is (SI)."""
-        self._si_predictor()  # (re)builds the folded coefficients with the fast actor
-        return base_features(s) @ self._base_si_W
 
     def predict(self, s: np.ndarray) -> np.ndarray:
         if self._out_scale is None or self.sigma_delta is None:
@@ -1047,8 +1046,8 @@ class PerDdpg(Method):
                 f'{self.name}: predict() takes a state (4,) or a batch (N, 4), got shape {s.shape}'
             )
         z = self._si_predictor()(s)
-        if self.base_W is not None:
-            z += self._base_si(s)
+        if self._base_si_W is not None:  # the base, on SI terms, shrunk as the rest
+            z += base_features(s) @ self._base_si_W
         if self.hp.parameterisation == 'absolute':
             z = z * self._out_scale
             if np.any(self.shrink != 1.0):

@@ -49,6 +49,7 @@ import numpy as np
 
 from ship_ident.learning.base import Method, MethodError, make_method, method_class
 from ship_ident.learning.numpy_nets import ACTIVATION_FNS
+from ship_ident.learning.per_ddpg import ACTION_DIM, N_BASE, base_features, base_si_coefficients
 from ship_ident.learning.scaler import MaxAbsScaler, ScalerError
 
 N_OUT = 3
@@ -123,11 +124,7 @@ class _Stack:
         if self.mul is not None:
             z *= self.mul
         if self.base is not None:
-            from ship_ident.learning.per_ddpg import base_features
-
-            one = x2.ndim == 2 and len(x2) == 1  # a single state: the scalar path
-            f = base_features(x2[0])[None, :] if one else base_features(x2)
-            z += np.matmul(f, self.base)
+            z += np.matmul(base_features(x2), self.base)
         if self.residual:
             z += x2[..., :N_OUT]
         return z
@@ -157,8 +154,6 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
         act = ACTIVATION_FNS[activations.pop()]
         base = None
         if any(getattr(m, 'base_W', None) is not None for m in members):
-            from ship_ident.learning.per_ddpg import ACTION_DIM, N_BASE, base_si_coefficients
-
             base = np.stack(
                 [
                     base_si_coefficients(m.base_W, m.scaler.scale, m._out_scale * m.shrink)
