@@ -190,7 +190,12 @@ class Hyperparameters:
     base_terms: str = 'none'  # 'quadratic': an offline fit first fits ridge least squares of the
     # increment on base_features (the terms of the manoeuvring equations) and the actor learns
     # what it leaves (its code the remainder in units of the remainder's RMS); the prediction is
-    # the sum. Residual parameterisations only; online (warm-up) fits leave it out
+    # the sum. Residual parameterisations only. Online, see base_refit_every
+    base_refit_every: int = 10  # online, with base_terms and fresh_actions: the base is refitted
+    # every this many transitions on all transitions since the warm-up (normal equations summed),
+    # the buffer keeps codes without it; 0: no base online (docs/learner.md "... online")
+    base_online_ridge: float = 1e-5  # online: the base's ridge per transition (MaxAbs units), so
+    # that the terms a straight run has not excited yet stay near 0
     bc_alpha: Optional[float] = None  # > 0: the actor's loss is TD3+BC's (Fujimoto & Gu 2021,
     # Eq. 3): -alpha Q(s, mu(s)) / mean|Q| + mean (mu(s) - g)^2, g the target code (the action of
     # reward 0); their alpha = 2.5. None: the policy gradient alone (Eq. 12)
@@ -271,6 +276,14 @@ class PerDdpg(Method):
         self._out_scale = None
         self.shrink = np.ones(ACTION_DIM)  # held-out shrinkage of the increment toward persistence
         self.base_W: Optional[np.ndarray] = None  # (N_BASE, 3): the base model, normalised units
+        self._raw_buffer = False  # online base: the buffer's codes are without the base
+        self._base_A: Optional[np.ndarray] = None  # online base: sum of F^T F ...
+        self._base_b: Optional[np.ndarray] = None  # ... of F^T d ...
+        self._base_n = 0  # ... and the transitions in them
+        self._acc_lo = self._acc_hi = None  # ... and the range of their states
+        self.base_lo: Optional[np.ndarray] = None  # online base: its inputs are clipped to the
+        self.base_hi: Optional[np.ndarray] = None  # range it was fitted on (normalised; 4 each)
+        self._base_clip_si = None  # ... that range in SI units, as predict() uses it
         self._base_si_W: Optional[np.ndarray] = None  # ... on SI terms, as predict() uses it
         if hp.scale is not None:
             self.scaler = MaxAbsScaler(np.asarray(hp.scale, dtype=float))
@@ -366,7 +379,7 @@ class PerDdpg(Method):
             raise MethodError(
                 f'{self.name}: holdout_fraction must be in [0, 0.9), got {hp.holdout_fraction!r}'
             )
-        for k in ('select_steps', 'rollout_steps'):
+        for k in ('select_steps', 'rollout_steps', 'base_refit_every'):
             v = getattr(hp, k)
             if not isinstance(v, int) or isinstance(v, bool) or v < 0:
                 raise MethodError(f'{self.name}: {k} must be an integer >= 0, got {v!r}')
@@ -406,6 +419,7 @@ class PerDdpg(Method):
             'sigma_delta_floor',
             'online_sigma_delta_floor',
             'log_every_s',
+            'base_online_ridge',
         )
         for k in positive:
             v = getattr(hp, k)
@@ -457,14 +471,63 @@ class PerDdpg(Method):
         """Return the base model's increment (normalised units), 0 without one."""
         if self.base_W is None:
             return 0.0
+        if self.base_lo is not None:
+            s_n = np.clip(s_n, self.base_lo, self.base_hi)
         return base_features(s_n) @ self.base_W
 
-    def _target_code(self, s_n: np.ndarray, sn_n: np.ndarray) -> np.ndarray:
+    def _target_code(self, s_n: np.ndarray, sn_n: np.ndarray, base: bool = True) -> np.ndarray:
         p = self.hp.parameterisation
         if p == 'absolute':
             return sn_n[..., :ACTION_DIM]
-        d = sn_n[..., :ACTION_DIM] - s_n[..., :ACTION_DIM] - self._base(s_n)
+        d = sn_n[..., :ACTION_DIM] - s_n[..., :ACTION_DIM]
+        if base:
+            d = d - self._base(s_n)
         return d / self.sigma_delta if p == 'scaled_residual' else d
+
+    def _base_code(self, s_n: np.ndarray) -> np.ndarray:
+        """Return the base's increment in code units (what a raw-buffer code is less)."""
+        b = self._base(s_n)
+        return b / self.sigma_delta if self.hp.parameterisation == 'scaled_residual' else b
+
+    # -- the base online: ridge least squares on the normal equations of the whole stream --------
+    def _online_base_on(self) -> bool:
+        hp = self.hp
+        return hp.base_terms != 'none' and hp.fresh_actions and hp.base_refit_every > 0
+
+    def _base_accumulate(self, s_n: np.ndarray, sn_n: np.ndarray) -> None:
+        F = base_features(s_n).reshape(-1, N_BASE)
+        d = (sn_n[..., :ACTION_DIM] - s_n[..., :ACTION_DIM]).reshape(-1, ACTION_DIM)
+        x = s_n.reshape(-1, STATE_DIM)
+        if self._base_A is None:
+            self._base_A = np.zeros((N_BASE, N_BASE))
+            self._base_b = np.zeros((N_BASE, ACTION_DIM))
+            self._acc_lo, self._acc_hi = x.min(axis=0), x.max(axis=0)
+        else:
+            np.minimum(self._acc_lo, x.min(axis=0), out=self._acc_lo)
+            np.maximum(self._acc_hi, x.max(axis=0), out=self._acc_hi)
+        self._base_A += F.T @ F
+        self._base_b += F.T @ d
+        self._base_n += F.shape[0]
+
+    def _base_refit(self) -> None:
+        """
+        Refit the online base on everything accumulated (a failed solve keeps the old one).
+
+        Its inputs are clipped to the range of the states it was fitted on: a quadratic fitted on
+        a straight run would otherwise extrapolate to the first turn's rudder, tens of MaxAbs
+        units beyond the warm-up's scale, until the next refit.
+        """
+        A = self._base_A + self.hp.base_online_ridge * self._base_n * np.eye(N_BASE)
+        try:
+            W = np.linalg.solve(A, self._base_b).astype(np.float32).astype(float)
+        except np.linalg.LinAlgError:
+            return
+        if np.all(np.isfinite(W)):
+            self.base_W = W
+            self.base_lo = self._acc_lo.astype(np.float32).astype(float)
+            self.base_hi = self._acc_hi.astype(np.float32).astype(float)
+            self._np_actor = None  # the folded SI coefficients are rebuilt on the next predict
+            self._si_actor = None
 
     def _decode(self, s_n: np.ndarray, c: np.ndarray) -> np.ndarray:
         p = self.hp.parameterisation
@@ -605,6 +668,8 @@ class PerDdpg(Method):
         idx, w = buf.sample(hp.batch_size, self.rng)
         s = torch.from_numpy(buf.data['s'][idx].astype(np.float32))
         g = buf.data['g'][idx]
+        if self._raw_buffer and self.base_W is not None:  # online: codes less the current base
+            g = g - self._base_code(buf.data['s'][idx])
         c_pi = self.actor(s)  # mu(s), with grad for the actor step
         if hp.fresh_actions:
             noise = self._noise_std() * self.rng.standard_normal((idx.size, ACTION_DIM))
@@ -741,8 +806,10 @@ class PerDdpg(Method):
         self.n_observed += 1
         if self.buffer is None:
             if self.scaler.fitted and self.sigma_delta is not None:
+                # fixed scales, or a resumed model: a loaded base stays as it was fitted
                 self._out_scale = self.scaler.scale[:ACTION_DIM].copy()
                 self._make_buffer()
+                self._raw_buffer = self.base_W is None and self._online_base_on()
             else:
                 self._pending.append((s, s_next[:ACTION_DIM]))
                 if len(self._pending) < self.hp.warmup:
@@ -753,12 +820,22 @@ class PerDdpg(Method):
                 self._fit_normalisation(S, Sn, online=True)
                 self._make_buffer()
                 sn = self.scaler.transform(S)
-                gn = self._target_code(sn, self.scaler.transform(Sn))
+                snn = self.scaler.transform(Sn)
+                self._raw_buffer = self._online_base_on()
+                if self._raw_buffer:
+                    self._base_accumulate(sn, snn)
+                    self._base_refit()
+                gn = self._target_code(sn, snn, base=not self._raw_buffer)
                 for i in range(S.shape[0]):
                     self._store(sn[i], gn[i])
                 return
         s_n = s / self.scaler.scale
-        g = self._target_code(s_n, s_next[:ACTION_DIM] / self._out_scale)
+        sn_n = s_next[:ACTION_DIM] / self._out_scale
+        if self._raw_buffer:
+            self._base_accumulate(s_n, sn_n)
+            if self._base_n % self.hp.base_refit_every == 0:
+                self._base_refit()
+        g = self._target_code(s_n, sn_n, base=not self._raw_buffer)
         self._store(s_n, g)
 
     def update(self, n_steps: int = 1) -> dict:
@@ -1034,6 +1111,11 @@ class PerDdpg(Method):
                     self.base_W, self.scaler.scale, self._out_scale * self.shrink
                 )
             )
+            self._base_clip_si = (
+                None
+                if self.base_W is None or self.base_lo is None
+                else (self.base_lo * self.scaler.scale, self.base_hi * self.scaler.scale)
+            )
             self._si_actor = fast
         return self._si_actor
 
@@ -1047,7 +1129,10 @@ class PerDdpg(Method):
             )
         z = self._si_predictor()(s)
         if self._base_si_W is not None:  # the base, on SI terms, shrunk as the rest
-            z += base_features(s) @ self._base_si_W
+            if self._base_clip_si is not None:  # an online base: within its data's range
+                z += base_features(np.clip(s, *self._base_clip_si)) @ self._base_si_W
+            else:
+                z += base_features(s) @ self._base_si_W
         if self.hp.parameterisation == 'absolute':
             z = z * self._out_scale
             if np.any(self.shrink != 1.0):
@@ -1075,12 +1160,17 @@ class PerDdpg(Method):
             'sigma_delta': [float(x) for x in self.sigma_delta],
             'steps': int(self.steps),
             'shrink': [float(x) for x in self.shrink],
-            'base': self.base_W is not None,  # an offline fit's base model (tensor base.W)
+            'base': self.base_W is not None,  # the base model (tensor base.W)
+            'base_clip': self.base_W is not None and self.base_lo is not None,  # online: its
+            # inputs' range (tensors base.lo, base.hi)
             'n_observed': int(self.n_observed),
             'input_names': ['u', 'v', 'r', 'delta'],
             'output_names': ['u', 'v', 'r'],
         }
         base = {} if self.base_W is None else {'base.W': self.base_W.astype(np.float32)}
+        if config['base_clip']:
+            base['base.lo'] = self.base_lo.astype(np.float32)
+            base['base.hi'] = self.base_hi.astype(np.float32)
         if self._nets is None and self._arrays is not None:  # loaded, never trained here
             return config, dict({k: v.copy() for k, v in self._arrays.items()}, **base)
         from ship_ident.learning.networks import state_arrays
@@ -1161,7 +1251,30 @@ class PerDdpg(Method):
                     )
                 else:
                     obj.base_W = W.copy()
-        extra = sorted(set(tensors) - expected - ({'base.W'} if has_base is True else set()))
+        clip = config.get('base_clip', False)  # offline bases and older models: none
+        if not isinstance(clip, bool) or (clip and has_base is not True):
+            problems.append(f'config base_clip must be false, or true with a base, got {clip!r:.40}')
+        elif clip:
+            lo, hi = tensors.get('base.lo'), tensors.get('base.hi')
+            if lo is None or hi is None:
+                problems.append('config base_clip is true but base.lo or base.hi is missing')
+            else:
+                lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+                if (
+                    lo.shape != (STATE_DIM,)
+                    or hi.shape != (STATE_DIM,)
+                    or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+                    or np.any(lo > hi)
+                ):
+                    problems.append(
+                        f'base.lo and base.hi must be {STATE_DIM} finite numbers each, lo <= hi'
+                    )
+                else:
+                    obj.base_lo, obj.base_hi = lo.copy(), hi.copy()
+        known = ({'base.W'} if has_base is True else set()) | (
+            {'base.lo', 'base.hi'} if clip is True and has_base is True else set()
+        )
+        extra = sorted(set(tensors) - expected - known)
         if extra:
             problems.append(f'unexpected tensor(s) {", ".join(extra[:5])}')
         if problems:

@@ -152,6 +152,8 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
         b = [np.stack([a.b[i] for a in acts])[:, None, :] for i in range(len(acts[0].W))]
         mul = np.stack([m._out_scale for m in members])[:, None, :] if absolute else None
         act = ACTIVATION_FNS[activations.pop()]
+        if any(getattr(m, 'base_lo', None) is not None for m in members):
+            return None  # an online base clips its inputs: each member's own predict
         base = None
         if any(getattr(m, 'base_W', None) is not None for m in members):
             base = np.stack(

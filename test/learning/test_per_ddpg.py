@@ -469,21 +469,97 @@ def test_base_model_is_least_squares_and_the_actor_learns_the_rest():
     e_base = np.sqrt(np.mean((sn_n - s_n[:, :3] - F @ m.base_W) ** 2))
     e_pers = np.sqrt(np.mean((sn_n - s_n[:, :3]) ** 2))
     assert e_base < 0.3 * e_pers
-    # online (warm-up) the agent has no base; the faithful agent never
-    on = make_method('per-ddpg', seed=0, warmup=200)
-    for i in range(250):
-        on.observe(S[i], Sn[i])
-    assert on.base_W is None
-    on.update(3)  # what the identifier's training worker hands back: no base in it
-    c, t = on.get_state()
-    assert c['base'] is False and 'base.W' not in t
-    back = method_class('per-ddpg').from_state(json.loads(json.dumps(c)), t)
-    assert back.base_W is None
-    np.testing.assert_allclose(back.predict(S[:50]), on.predict(S[:50]), rtol=1e-6, atol=1e-9)
     with pytest.raises(MethodError, match='residual parameterisation'):
         make_method('per-ddpg', parameterisation='absolute', actor_head='sigmoid_tanh')
     with pytest.raises(MethodError, match='base_terms must be one of'):
         make_method('per-ddpg', base_terms='cubic')
+
+
+def test_online_base_is_refitted_on_the_whole_stream():
+    """
+    Online the base is ridge least squares on every transition since the warm-up.
+
+    Fitted at the warm-up, refitted every base_refit_every transitions on the summed normal
+    equations (ridge base_online_ridge per transition); the buffer keeps the codes without the
+    base and the learning step takes the current base off them; the worker's state carries it.
+    """
+    from ship_ident.learning.per_ddpg import base_features
+
+    S, Sn, _ = _quadratic_system()
+    on = make_method('per-ddpg', seed=0, warmup=200, base_refit_every=100)
+
+    def ridge(n):
+        s_n, sn_n = on.scaler.transform(S[:n]), on.scaler.transform(Sn[:n, :3])
+        F = base_features(s_n)
+        A = F.T @ F + on.hp.base_online_ridge * n * np.eye(10)
+        return np.linalg.solve(A, F.T @ (sn_n - s_n[:, :3]))
+
+    for i in range(199):
+        on.observe(S[i], Sn[i])
+    assert on.base_W is None
+    on.observe(S[199], Sn[199])
+    np.testing.assert_allclose(on.base_W, ridge(200), rtol=1e-5, atol=1e-7)
+    for i in range(200, 1050):
+        on.observe(S[i], Sn[i])
+    np.testing.assert_allclose(on.base_W, ridge(1000), rtol=1e-5, atol=1e-7)  # the last refit
+    # its inputs clipped to the range of the states it was fitted on
+    x = on.scaler.transform(S[:1000])
+    np.testing.assert_allclose(on.base_lo, x.min(0), rtol=1e-6)
+    np.testing.assert_allclose(on.base_hi, x.max(0), rtol=1e-6)
+    far = np.array([[x[:, 0].mean(), 0.0, 0.0, 40.0 * x[:, 3].max()]])
+    edge = far.copy()
+    edge[0, 3] = on.base_hi[3]
+    np.testing.assert_allclose(on._base(far), on._base(edge))
+    s_n = on.buffer.data['s'][:1050]
+    sn_n = on.scaler.transform(Sn[:1050, :3])
+    raw = on.buffer.data['g'][:1050]
+    np.testing.assert_allclose(raw, on._target_code(s_n, sn_n, base=False), rtol=1e-9)
+    np.testing.assert_allclose(raw - on._base_code(s_n), on._target_code(s_n, sn_n), atol=1e-9)
+    F = base_features(s_n)
+    e_base = np.sqrt(np.mean((sn_n - s_n[:, :3] - F @ on.base_W) ** 2))
+    e_pers = np.sqrt(np.mean((sn_n - s_n[:, :3]) ** 2))
+    assert e_base < 0.3 * e_pers
+    on.update(3)  # what the identifier's training worker hands back: the base in it
+    c, t = on.get_state()
+    assert c['base'] is True and c['base_clip'] is True and t['base.W'].shape == (10, 3)
+    assert t['base.lo'].shape == t['base.hi'].shape == (4,)
+    cfg = json.loads(json.dumps(c))
+    back = method_class('per-ddpg').from_state(cfg, t)
+    np.testing.assert_array_equal(back.base_W, on.base_W)
+    np.testing.assert_array_equal(back.base_lo, on.base_lo)
+    wide = np.vstack([S[:50], far * on.scaler.scale])  # the SI path clips as the normalised one
+    np.testing.assert_allclose(back.predict(wide), on.predict(wide), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(
+        on.predict(wide), on._predict_normalised(on.scaler.transform(wide)) * on._out_scale,
+        rtol=1e-6, atol=1e-9,
+    )
+    from ship_ident.learning.uncertainty import _stack_members
+
+    assert _stack_members([on, back]) is None  # the batched stack has no clip: members predict
+    for bad_cfg, bad_t, words in (
+        (dict(cfg, base_clip='yes'), t, 'base_clip'),
+        (dict(cfg, base_clip=True, base=False), t, 'base_clip'),
+        (cfg, {k: v for k, v in t.items() if k != 'base.hi'}, 'base.hi'),
+        (cfg, dict(t, **{'base.lo': t['base.hi'] + 1}), 'lo <= hi'),
+        (cfg, dict(t, **{'base.lo': np.full(3, 0.0, np.float32)}), 'base.lo'),
+        (cfg, dict(t, **{'base.hi': np.full(4, np.inf, np.float32)}), 'base.lo'),
+        (dict(cfg, base_clip=False), t, 'unexpected tensor'),
+    ):
+        with pytest.raises(MethodError, match=words):
+            method_class('per-ddpg').from_state(bad_cfg, bad_t)
+    # a resumed model keeps its base: the buffer's codes are taken less it
+    back.observe(S[1050], Sn[1050])
+    np.testing.assert_array_equal(back.base_W, on.base_W)
+    assert not back._raw_buffer
+    # off: base_refit_every 0, no base terms, or the faithful agent
+    for hp in ({'base_refit_every': 0}, {'base_terms': 'none'}):
+        off = make_method('per-ddpg', seed=0, warmup=200, **hp)
+        for i in range(300):
+            off.observe(S[i], Sn[i])
+        assert off.base_W is None and not off._raw_buffer
+    for bad in ({'base_refit_every': -1}, {'base_refit_every': 2.5}, {'base_online_ridge': 0.0}):
+        with pytest.raises(MethodError, match=next(iter(bad))):
+            make_method('per-ddpg', **bad)
 
 
 def test_base_model_saved_and_reloaded_and_old_files_load_without_it():
