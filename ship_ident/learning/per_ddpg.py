@@ -32,7 +32,9 @@ Online use (the identifier node): ``observe(s, s_next)`` per transition, ``updat
 ``predict`` once ``ready``. Online, the scaler and ``sigma_delta`` are fitted once, on the first
 ``warmup`` transitions, with the MaxAbs scale widened by ``scale_margin`` and floored by
 ``min_scale`` (SI), then frozen so that learned weights stay valid; pass ``scale`` and
-``sigma_delta`` as hyperparameters to fix them from prior knowledge instead.
+``sigma_delta`` as hyperparameters to fix them from prior knowledge instead. The base is fitted at
+the warm-up and refitted every ``base_refit_every`` transitions on all of them (summed normal
+equations), its inputs clipped to the range it was fitted on.
 See docs/learner.md for the measurements behind the choices.
 """
 
