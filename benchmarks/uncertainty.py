@@ -8,12 +8,15 @@ Benchmark: how far the predictive uncertainty can be trusted, and what it costs.
    training data), the KVLCC2 test zigzags and the sample USV test bag; reliability diagram.
 2. **Online window coverage**: the identifier core (:class:`ship_ident.online.OnlineIdentifier`,
    RLS published) fed a USV random-manoeuvre stream with sensor noise Nlv2; the window coverage of
-   the 95 % interval after the warm-up.
+   the 95 % interval after the warm-up; ``online-agent``: the same stream fed at
+   ``--online-speed`` times real time with the agent (``per-ddpg``, its worker training)
+   published, the window coverage of its covariance (its own recent errors).
 3. **P-time with uncertainty**: median wall time of one single-state ``predict_dist`` of a K = 5
    ``per-ddpg`` ensemble, against ``predict`` of one member, in the same run.
 
     .venv/bin/python benchmarks/uncertainty.py --budget-s 60            # ~15 min on 2 shared cores
     .venv/bin/python benchmarks/uncertainty.py --only ptime online       # ~1 min
+    .venv/bin/python benchmarks/uncertainty.py --only online-agent       # ~2 min
 """
 
 import argparse
@@ -127,6 +130,65 @@ def online(args):
         )
 
 
+def online_agent(args):
+    """Window coverage of the identifier's learning agent (its worker training) on the stream."""
+    from ship_ident.maneuvers import simulate
+    from ship_ident.online import OnlineConfig, OnlineIdentifier
+
+    tr = simulate(
+        ship='usv',
+        maneuver='random',
+        angle_deg=25.0,
+        rate_hz=10.0,
+        duration_s=args.online_s,
+        noise='nlv2',
+        seed=args.seed,
+    )
+    ident = OnlineIdentifier(
+        OnlineConfig(
+            method='per-ddpg',
+            agent='per-ddpg',
+            seed=args.seed,
+            warmup_samples=300,
+            diagnostics_window=600,
+            trainer_between_states=False,
+        )
+    )
+    print(
+        f'online agent (USV random manoeuvres +-25 deg, Nlv2, {args.online_s:g} s at 10 Hz fed at '
+        f'{args.online_speed:g}x real time, per-ddpg published, its worker training): window '
+        'coverage (600 transitions) every 60 s once the agent predicts:'
+    )
+    t0 = time.monotonic()
+    next_poll = 0.0
+    try:
+        for k in range(len(tr)):
+            wait = t0 + (float(tr.t[k]) - float(tr.t[0])) / args.online_speed - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            ident.on_rudder(float(tr.delta[k]), float(tr.t[k]) - 0.01)
+            ident.on_state(float(tr.t[k]), float(tr.u[k]), float(tr.v[k]), float(tr.r[k]))
+            now = time.monotonic()
+            if now >= next_poll:
+                next_poll = now + 0.2
+                ident.poll_trainer()
+                ident.apply_agent_weights()
+            if k % 600 == 599:
+                unc = ident.diagnostics()['uncertainty']
+                u = unc.get('per-ddpg')
+                if not u or not u.get('coverage_95'):
+                    print(f'  t {round(float(tr.t[k])):5d} s  agent: no window yet ({sorted(unc)})')
+                    continue
+                c, sd = u['coverage_95'], u['mean_std']
+                print(
+                    f'  t {round(float(tr.t[k])):5d} s  coverage u {c["u"]:.3f} v {c["v"]:.3f} '
+                    f'r {c["r"]:.3f}   mean std u {sd["u"]:.2e} v {sd["v"]:.2e} r {sd["r"]:.2e}'
+                    f'   updates {(ident.agent_stats or {}).get("steps")}'
+                )
+    finally:
+        ident.close()
+
+
 def ptime(args):
     from ship_ident.learning.uncertainty import Ensemble
     from ship_ident.maneuvers import simulate
@@ -175,10 +237,13 @@ def main():
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--online-s', type=float, default=600.0)
     ap.add_argument(
+        '--online-speed', type=float, default=5.0, help='online-agent: stream x real time'
+    )
+    ap.add_argument(
         '--only',
         nargs='+',
-        default=['table', 'online', 'ptime'],
-        choices=('table', 'online', 'ptime'),
+        default=['table', 'online', 'online-agent', 'ptime'],
+        choices=('table', 'online', 'online-agent', 'ptime'),
     )
     args = ap.parse_args()
     import torch
@@ -186,7 +251,9 @@ def main():
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     for part in args.only:
-        {'table': table, 'online': online, 'ptime': ptime}[part](args)
+        {'table': table, 'online': online, 'online-agent': online_agent, 'ptime': ptime}[part](
+            args
+        )
     print(f'finished in {time.perf_counter() - t0:.0f} s')
 
 

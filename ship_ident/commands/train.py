@@ -102,6 +102,12 @@ def register(sub):
         'variance (default 0.2; 0: no recalibration). Methods without an ensemble are '
         'then refitted on the whole slice and keep the scale',
     )
+    p.add_argument(
+        '--calibration-two-sided',
+        action='store_true',
+        help='let the recalibration narrow the predicted variance too (default: it only widens '
+        'it; docs/uncertainty.md "Widen only")',
+    )
     p.add_argument('--ship', default=None, help='ship name stored in the metadata (e.g. mariner)')
     p.add_argument('--out', required=True, metavar='MODEL_DIR', help='model directory to write')
     p.add_argument('--quiet', action='store_true', help='print no progress lines')
@@ -135,6 +141,7 @@ def train_model(
     ensemble: Optional[int] = None,
     calibration_fraction: Optional[float] = None,
     split_budget: bool = False,
+    widen_only: bool = True,
 ):
     """
     Train ``method`` on the leading ``train_fraction`` of each trajectory.
@@ -168,6 +175,7 @@ def train_model(
         callback=callback,
         calibration_fraction=cal_fraction,
         split_budget=split_budget,
+        widen_only=widen_only,
     )
     t_time = time.perf_counter() - t0
     data = []
@@ -255,6 +263,7 @@ def run(args):
         ensemble=args.ensemble,
         calibration_fraction=args.calibration_fraction,
         split_budget=args.split_budget,
+        widen_only=not args.calibration_two_sided,
     )
     print(
         f'trained in {meta["t_time_s"]:.1f} s on {meta["n_transitions"]} transitions '

@@ -26,7 +26,10 @@ training slice, in time order, which the model never saw), the per-DOF variance 
 ``|y_d - mean_d| / std_d`` (Vovk et al. 2005; Lei et al. 2018, Angelopoulos & Bates 2021): the
 calibrated central 95 % interval then covers 95 % of exchangeable held-out samples. It targets the
 interval the users ask for (95 %) rather than the variance (which heavy tails and autocorrelated
-model error inflate), and it keeps the Gaussian form for the covariance topics and the bands.
+model error inflate), and it keeps the Gaussian form for the covariance topics and the bands. By
+default the scale only widens (``widen_only``: ``c_d >= 1``): the held-out part is the latest
+stretch of the training run, and a quiet stretch would narrow an interval that other manoeuvres
+then exceed (measured: KVLCC2 u, the USV bag's r; docs/uncertainty.md "Widen only").
 
 Online (:class:`ResidualCovariance`, :class:`CoverageWindow`): the identifier node's agent learns
 in a worker process and has no ensemble; its covariance is the exponentially weighted covariance of
@@ -577,12 +580,16 @@ def conformal_quantile(scores: np.ndarray, level: float = 0.95) -> float:
     return float(a[j - 1]) if 1 <= j <= n else float('inf')
 
 
-def fit_variance_scale(method: Method, X: np.ndarray, Y: np.ndarray, level: float = 0.95) -> dict:
+def fit_variance_scale(
+    method: Method, X: np.ndarray, Y: np.ndarray, level: float = 0.95, widen_only: bool = True
+) -> dict:
     """
     Fit the per-DOF variance scale that makes the ``level`` interval cover ``level`` of (X, Y).
 
     ``X`` are the model inputs (states or windows), ``Y`` (N, 3) the measured next [u, v, r].
     Computed from the raw (uncalibrated) covariance; returns the calibration record.
+    ``widen_only``: a DOF the raw covariance already covers keeps scale 1 (the split-conformal
+    scale is recorded as ``conformal_scale``).
     """
     mean, cov = method._predict_dist(X)
     Y = np.asarray(Y, dtype=float)[:, :N_OUT]
@@ -593,21 +600,27 @@ def fit_variance_scale(method: Method, X: np.ndarray, Y: np.ndarray, level: floa
         raise MethodError(
             f'too few held-out samples ({Y.shape[0]}) to calibrate the {level:.0%} interval'
         )
-    scale = np.maximum((q / z_value(level)) ** 2, 1e-12)
+    conformal = np.maximum((q / z_value(level)) ** 2, 1e-12)
+    scale = np.maximum(conformal, 1.0) if widen_only else conformal
     raw_cov = np.mean(z <= z_value(level), axis=0)
     return {
         'kind': 'variance_scale',
-        'rule': f'split-conformal {level:.0%} quantile of |residual| / std',
+        'rule': f'split-conformal {level:.0%} quantile of |residual| / std'
+        + (', widen only' if widen_only else ''),
         'level': level,
         'scale': [float(v) for v in scale],
+        'conformal_scale': [float(v) for v in conformal],
+        'widen_only': bool(widen_only),
         'n': int(Y.shape[0]),
         'raw_coverage': [float(v) for v in raw_cov],
     }
 
 
-def calibrate(method: Method, trajs, level: float = 0.95, rollout: bool = True) -> Optional[dict]:
+def calibrate(
+    method: Method, trajs, level: float = 0.95, rollout: bool = True, widen_only: bool = True
+) -> Optional[dict]:
     """
-    Fit and set ``method.var_scale`` on the held-out trajectories.
+    Fit and set ``method.var_scale`` on the held-out trajectories (``widen_only``: scales >= 1).
 
     ``rollout``: then also ``method.rollout_scale``, the widening of the multi-step band
     (:func:`ship_ident.uncertainty_eval.fit_rollout_scale`), on the same trajectories.
@@ -628,7 +641,7 @@ def calibrate(method: Method, trajs, level: float = 0.95, rollout: bool = True) 
             Y.append(st[idx + 1, :N_OUT])
     if not X:
         return None
-    rec = fit_variance_scale(method, np.concatenate(X), np.concatenate(Y), level)
+    rec = fit_variance_scale(method, np.concatenate(X), np.concatenate(Y), level, widen_only)
     method.var_scale = np.asarray(rec['scale'], dtype=float)
     if rollout:
         from ship_ident.uncertainty_eval import fit_rollout_scale
@@ -650,6 +663,7 @@ def train_calibrated(
     callback=None,
     calibration_fraction: Optional[float] = None,
     split_budget: bool = False,
+    widen_only: bool = True,
 ):
     """
     Train ``method`` on trajectory slices and recalibrate its variance on held-out data.
@@ -672,7 +686,7 @@ def train_calibrated(
     S, S_next = transitions(fit_part)
     m = build(method, seed=seed, params=params, ensemble=ensemble, split_budget=split_budget)
     log = m.fit(S, S_next, budget_s=budget_s, callback=callback)
-    rec = calibrate(m, cal_part)
+    rec = calibrate(m, cal_part, widen_only=widen_only)
     if rec is not None and not isinstance(m, Ensemble):
         S, S_next = transitions(train_slices)
         m = build(method, seed=seed, params=params, ensemble=ensemble)

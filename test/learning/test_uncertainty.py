@@ -217,6 +217,15 @@ def test_variance_scale_recovers_a_wrong_spread():
     m.var_scale = np.asarray(rec['scale'])
     c, _ = cover(m, *linear_data(4000, 13))
     assert np.all((c > 0.93) & (c < 0.97)), c
+    # too wide a spread: the two-sided scale narrows it, the default (widen only) keeps it
+    m._sigma = m._sigma * 16.0  # now twice the true std (_sigma holds variances)
+    m.var_scale = None
+    two = fit_variance_scale(m, S, Sn[:, :3], widen_only=False)
+    np.testing.assert_allclose(two['scale'], 0.25, rtol=0.12)
+    wide = fit_variance_scale(m, S, Sn[:, :3])
+    assert wide['widen_only'] and wide['scale'] == [1.0, 1.0, 1.0]
+    np.testing.assert_allclose(wide['conformal_scale'], two['scale'])
+    assert all(c > 0.99 for c in wide['raw_coverage'])
 
 
 def test_conformal_quantile():
