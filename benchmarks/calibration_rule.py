@@ -10,7 +10,7 @@ turning circle, the KVLCC2 test zigzags, the sample USV test bag;
 does (per-ddpg: K = 5, 60 s each) and evaluated with three variance scales: the split-conformal
 one (two-sided, which may narrow), the same clipped at 1 (widen only, the default) and none (the
 raw covariance). Prints the 95 % one-step coverage per DOF, the NLL (MaxAbs units), the free-run
-band coverage and the skill. About 25 min for both methods on 2 cores.
+band coverage and the skill. About 12 min for both methods on 2 cores.
 """
 
 import os
