@@ -198,6 +198,8 @@ class Hyperparameters:
     # the buffer keeps codes without it; 0: no base online (docs/learner.md "... online")
     base_online_ridge: float = 1e-5  # online: the base's ridge per transition (MaxAbs units), so
     # that the terms a straight run has not excited yet stay near 0
+    base_forgetting: float = 1.0  # online: the normal equations' forgetting factor per
+    # transition (1: the whole stream; 0.9995: a memory of about 2000 transitions, as rls)
     bc_alpha: Optional[float] = None  # > 0: the actor's loss is TD3+BC's (Fujimoto & Gu 2021,
     # Eq. 3): -alpha Q(s, mu(s)) / mean|Q| + mean (mu(s) - g)^2, g the target code (the action of
     # reward 0); their alpha = 2.5. None: the policy gradient alone (Eq. 12)
@@ -282,6 +284,7 @@ class PerDdpg(Method):
         self._base_A: Optional[np.ndarray] = None  # online base: sum of F^T F ...
         self._base_b: Optional[np.ndarray] = None  # ... of F^T d ...
         self._base_n = 0  # ... and the transitions in them
+        self._base_w = 0.0  # ... their weight with the forgetting
         self._acc_lo = self._acc_hi = None  # ... and the range of their states
         self.base_lo: Optional[np.ndarray] = None  # online base: its inputs are clipped to the
         self.base_hi: Optional[np.ndarray] = None  # range it was fitted on (normalised; 4 each)
@@ -432,6 +435,10 @@ class PerDdpg(Method):
                 and v > 0
             ):
                 raise MethodError(f'{self.name}: {k} must be a positive number, got {v!r}')
+        if not (0.5 <= hp.base_forgetting <= 1.0):
+            raise MethodError(
+                f'{self.name}: base_forgetting must be in [0.5, 1], got {hp.base_forgetting!r}'
+            )
         if not (0.0 < hp.tau <= 1.0):
             raise MethodError(f'{self.name}: tau must be in (0, 1], got {hp.tau!r}')
         for k in (
@@ -507,9 +514,15 @@ class PerDdpg(Method):
         else:
             np.minimum(self._acc_lo, x.min(axis=0), out=self._acc_lo)
             np.maximum(self._acc_hi, x.max(axis=0), out=self._acc_hi)
+        rho = self.hp.base_forgetting
+        if rho < 1.0:
+            self._base_A *= rho
+            self._base_b *= rho
+            self._base_w *= rho
         self._base_A += F.T @ F
         self._base_b += F.T @ d
         self._base_n += F.shape[0]
+        self._base_w += F.shape[0]
 
     def _base_refit(self) -> None:
         """
@@ -519,7 +532,7 @@ class PerDdpg(Method):
         a straight run would otherwise extrapolate to the first turn's rudder, tens of MaxAbs
         units beyond the warm-up's scale, until the next refit.
         """
-        A = self._base_A + self.hp.base_online_ridge * self._base_n * np.eye(N_BASE)
+        A = self._base_A + self.hp.base_online_ridge * self._base_w * np.eye(N_BASE)
         try:
             W = np.linalg.solve(A, self._base_b).astype(np.float32).astype(float)
         except np.linalg.LinAlgError:

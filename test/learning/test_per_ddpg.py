@@ -557,7 +557,24 @@ def test_online_base_is_refitted_on_the_whole_stream():
         for i in range(300):
             off.observe(S[i], Sn[i])
         assert off.base_W is None and not off._raw_buffer
-    for bad in ({'base_refit_every': -1}, {'base_refit_every': 2.5}, {'base_online_ridge': 0.0}):
+    # with forgetting: the transitions after the warm-up weighted rho^age (the warm-up's as one)
+    rho = 0.99
+    fo = make_method('per-ddpg', seed=0, warmup=200, base_refit_every=100, base_forgetting=rho)
+    for i in range(700):
+        fo.observe(S[i], Sn[i])
+    s_n, sn_n = fo.scaler.transform(S[:700]), fo.scaler.transform(Sn[:700, :3])
+    w = np.concatenate([np.full(200, rho**500), rho ** np.arange(499, -1, -1)])
+    F = base_features(s_n)
+    A = F.T @ (w[:, None] * F) + fo.hp.base_online_ridge * w.sum() * np.eye(10)
+    ref = np.linalg.solve(A, F.T @ (w[:, None] * (sn_n - s_n[:, :3])))
+    np.testing.assert_allclose(fo.base_W, ref, rtol=1e-4, atol=1e-7)
+    for bad in (
+        {'base_refit_every': -1},
+        {'base_refit_every': 2.5},
+        {'base_online_ridge': 0.0},
+        {'base_forgetting': 0.2},
+        {'base_forgetting': 1.5},
+    ):
         with pytest.raises(MethodError, match=next(iter(bad))):
             make_method('per-ddpg', **bad)
 
