@@ -1268,7 +1268,9 @@ class PerDdpg(Method):
                     obj.base_W = W.copy()
         clip = config.get('base_clip', False)  # offline bases and older models: none
         if not isinstance(clip, bool) or (clip and has_base is not True):
-            problems.append(f'config base_clip must be false, or true with a base, got {clip!r:.40}')
+            problems.append(
+                f'config base_clip must be false, or true with a base, got {clip!r:.40}'
+            )
         elif clip:
             lo, hi = tensors.get('base.lo'), tensors.get('base.hi')
             if lo is None or hi is None:
