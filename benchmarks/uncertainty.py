@@ -177,7 +177,8 @@ def online_agent(args):
                 unc = ident.diagnostics()['uncertainty']
                 u = unc.get('per-ddpg')
                 if not u or not u.get('coverage_95'):
-                    print(f'  t {round(float(tr.t[k])):5d} s  agent: no window yet ({sorted(unc)})')
+                    t_s = round(float(tr.t[k]))
+                    print(f'  t {t_s:5d} s  agent: no window yet ({sorted(unc)})')
                     continue
                 c, sd = u['coverage_95'], u['mean_std']
                 print(
