@@ -2,7 +2,7 @@
 Online on a real stream: the published prediction on test bags after the training bags.
 
     .venv/bin/python benchmarks/online_real.py [--sets bags usv-causal] [--seeds 3]
-        [--speed 2] [--agent per-ddpg]
+        [--speed 2] [--agent per-ddpg] [--param KEY=VALUE ...]
 
 The identifier's core (``OnlineIdentifier``, the agent training in its worker process, as in the
 node) is fed the live (causal) estimate of the training bags, then of the test bags, at ``--speed``
@@ -68,9 +68,13 @@ def stream(train, test):
             t_next = a[-1, 0] + off + GAP_S
 
 
-def run(train, test, seed, speed, agent):
+def run(train, test, seed, speed, agent, params=None):
     cfg = OnlineConfig(
-        method='best', agent=agent, seed=seed, trainer_between_states=False
+        method='best',
+        agent=agent,
+        seed=seed,
+        trainer_between_states=False,
+        agent_hyperparameters=dict(params or {}),
     )
     ident = OnlineIdentifier(cfg)
     rows = []  # (truth next, {name: prediction}) of the test transitions
@@ -139,7 +143,17 @@ def main(argv=None):
     ap.add_argument('--seeds', type=int, default=3)
     ap.add_argument('--speed', type=float, default=2.0)
     ap.add_argument('--agent', default='per-ddpg')
+    ap.add_argument(
+        '--param',
+        action='append',
+        default=[],
+        metavar='KEY=VALUE',
+        help="the agent's hyperparameter, as ship-ident train --param (repeatable)",
+    )
     a = ap.parse_args(argv)
+    from ship_ident.commands.train import parse_params
+
+    params = parse_params(a.param)
     with tempfile.TemporaryDirectory() as tmp:
         for name in a.sets:
             train, test = load(name, Path(tmp))
@@ -150,7 +164,7 @@ def main(argv=None):
             print('|' + '---|' * (len(COLS) + 4))
             per = {c: [] for c in COLS}
             for seed in range(a.seeds):
-                res = run(train, test, seed, a.speed, a.agent)
+                res = run(train, test, seed, a.speed, a.agent, params)
                 for c in COLS:
                     per[c].append(res[c][1])
                 h = res['horizon']
