@@ -67,12 +67,11 @@ def table(args):
     )
 
 
-def online(args):
-    """Window coverage of the identifier core on a noisy stream, and the per-state cost it adds."""
+def _noisy_stream(args):
+    """Return the online parts' stream: USV random manoeuvres (+-25 deg), Nlv2 noise, 10 Hz."""
     from ship_ident.maneuvers import simulate
-    from ship_ident.online import OnlineConfig, OnlineIdentifier
 
-    tr = simulate(
+    return simulate(
         ship='usv',
         maneuver='random',
         angle_deg=25.0,
@@ -81,6 +80,13 @@ def online(args):
         noise='nlv2',
         seed=args.seed,
     )
+
+
+def online(args):
+    """Window coverage of the identifier core on a noisy stream, and the per-state cost it adds."""
+    from ship_ident.online import OnlineConfig, OnlineIdentifier
+
+    tr = _noisy_stream(args)
 
     def stream(with_cov):
         ident = OnlineIdentifier(
@@ -132,18 +138,9 @@ def online(args):
 
 def online_agent(args):
     """Window coverage of the identifier's learning agent (its worker training) on the stream."""
-    from ship_ident.maneuvers import simulate
     from ship_ident.online import OnlineConfig, OnlineIdentifier
 
-    tr = simulate(
-        ship='usv',
-        maneuver='random',
-        angle_deg=25.0,
-        rate_hz=10.0,
-        duration_s=args.online_s,
-        noise='nlv2',
-        seed=args.seed,
-    )
+    tr = _noisy_stream(args)
     ident = OnlineIdentifier(
         OnlineConfig(
             method='per-ddpg',
