@@ -15,7 +15,8 @@ by ``make-bag`` with a low-cost GPS/IMU's noise).
 Each prediction is the one made at a state before its next state arrived. Printed per data set and
 seed, over every transition of the test bags (none of which the models had seen when they
 predicted it): the one-step RMSE (mean of u, v, r over the warm-up's MaxAbs, as /diagnostics) and
-the skill against persistence of each raw model (``per-ddpg``, ``rls``), of what ``method:=best``
+the skill against persistence of each raw model (``per-ddpg``, ``rls``, their window-fitted
+``stack``, a candidate of ``best``), of what ``method:=best``
 published, and of what ``method:=per-ddpg`` and ``method:=rls`` would have published (the same
 models shrunk toward persistence by the window factor of ``shrink_to_persistence``); then the
 identifier's own rolling 5 s horizon skill at the end of the stream. Printed, never asserted.
@@ -40,7 +41,7 @@ from real_data import _extract, load_set  # noqa: E402
 from ship_ident.online import OnlineConfig, OnlineIdentifier  # noqa: E402
 
 GAP_S = 10.0
-COLS = ('per-ddpg', 'rls', 'published best', 'published per-ddpg', 'published rls')
+COLS = ('per-ddpg', 'rls', 'stack', 'published best', 'published per-ddpg', 'published rls')
 
 
 def load(name, work):
@@ -96,12 +97,19 @@ def run(train, test, seed, speed, agent, params=None):
                 rows.append((np.array([u, v, r]), prev[1]))
             pt, preds = ident.last_predictions
             prev = None
-            if pt == t and ident.warm and agent in preds and 'published' in preds:
+            if (
+                pt == t
+                and ident.warm
+                and agent in preds
+                and 'published' in preds
+                and 'stack' in preds
+            ):
                 s = np.array([u, v, r, d])
                 out = {
                     'persistence': preds['persistence'],
                     'per-ddpg': preds[agent],
                     'rls': preds['rls'],
+                    'stack': preds['stack'],
                     'published best': preds['published'],
                     'published per-ddpg': ident.published_value(agent, s, preds[agent]),
                     'published rls': ident.published_value('rls', s, preds['rls']),

@@ -881,3 +881,56 @@ def test_window_rmse_shrunk_is_the_rmse_of_the_shrunk_publication():
     want = np.sqrt(np.mean((pub - Sn[-50:, :3]) ** 2, axis=0))
     np.testing.assert_allclose(w.rmse('m', lam), want, rtol=1e-12)
     np.testing.assert_allclose(w.rmse('m', np.ones(3)), w.rmse('m'), rtol=1e-12)
+
+
+def test_stack_weights_are_the_non_negative_least_squares_of_two_increments():
+    from ship_ident.online.metrics import WindowMetrics
+
+    rng = np.random.default_rng(5)
+    w = WindowMetrics(400)
+    for _ in range(400):
+        s = np.r_[rng.normal(size=3), 0.0]
+        dy = rng.normal(size=3)
+        fa = dy + 0.5 * rng.normal(size=3)  # a noisy predictor of the increment
+        fb = dy + 0.5 * rng.normal(size=3)  # another, its noise independent
+        fc = -fa  # one that is anti-correlated with the truth
+        y = s[:3] + dy
+        w.add(s, y, {'a': s[:3] + fa, 'b': s[:3] + fb, 'c': s[:3] + fc})
+    W = w.stack_weights('a', 'b')
+    # two independent, equally noisy predictors: about half each (shrunk a little by the noise)
+    assert W.shape == (3, 2) and np.all(np.abs(W - 0.45) < 0.08), W
+    Wc = w.stack_weights('a', 'c')
+    assert np.all(Wc >= 0) and np.all(Wc[:, 1] == 0.0) and np.all(Wc[:, 0] > 0.6), Wc
+    assert w.stack_weights('a', 'missing') is None
+    assert WindowMetrics(40).stack_weights('a', 'b') is None
+
+
+def test_identifier_stack_is_a_candidate_and_no_worse_than_its_parts():
+    from ship_ident.learning.rls import RLS
+
+    class Biased:
+        ready = True
+        scaler = RLS().scaler
+
+        def predict(self, s):
+            s = np.asarray(s, dtype=float)
+            return s[..., :3] + 0.002
+
+    cfg = OnlineConfig(dt=DT, warmup_samples=50, method='best', agent='', diagnostics_window=200)
+    ident = OnlineIdentifier(cfg)
+    ident.agent = Biased()
+    ident.config.agent = 'per-ddpg'
+    ident.stacking = True
+    ident.selector = BestSelector(['per-ddpg', 'rls', 'stack', 'persistence'], margin=0.02)
+    for t, u, v, r, d in _toy_stream(600):
+        ident.on_rudder(d)
+        ident.on_state(t, u, v, r)
+    assert ident.stack_w is not None and np.all(ident.stack_w >= 0)
+    _, preds = ident.last_predictions
+    assert 'stack' in preds
+    # on this noiseless stream RLS is near exact: the stack leans on it, not on the biased agent
+    assert np.all(ident.stack_w[:, 1] > 0.8), ident.stack_w
+    r_stack = np.mean(ident.window.rmse('stack'))
+    assert r_stack < 0.1 * np.mean(ident.window.rmse('per-ddpg'))
+    assert r_stack < 1.3 * np.mean(ident.window.rmse('rls'))
+    assert ident.selector.current in ('rls', 'stack')

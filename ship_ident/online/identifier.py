@@ -70,6 +70,8 @@ class OnlineConfig:
     diagnostics_horizon_s: float = (
         5.0  # rolling rollout skill over the window at this horizon (0 = off)
     )
+    stack: bool = True  # with an agent: 'stack', s + a (f_agent - s) + b (f_rls - s), a, b >= 0
+    # per DOF fitted on the window every 10 transitions, is a predictor and a candidate of best
 
 
 @dataclass
@@ -174,8 +176,11 @@ class OnlineIdentifier:
                 )
         # persistence is a candidate of 'best': on a stream where the models are not yet (or never)
         # better than "nothing changes" one step ahead, 'best' publishes that
+        self.stacking = bool(c.stack and self.agent_label)
+        self.stack_w: Optional[np.ndarray] = None  # (3, 2): the stack's weights (agent, rls)
         self.selector = BestSelector(
-            [n for n in (self.agent_label, 'rls', 'persistence') if n],
+            [n for n in (self.agent_label, 'rls', 'stack' if self.stacking else '', 'persistence')
+             if n],
             margin=c.best_margin,
             patience=c.best_patience,
         )
@@ -359,7 +364,11 @@ class OnlineIdentifier:
                 self.metric_scale = np.where(self._maxabs > 0, self._maxabs, 1.0)
         self._eval_counter += 1
         if self._eval_counter % 10 == 0:
-            for name in (self.agent_label, 'rls'):
+            if self.stacking:
+                w = self.window.stack_weights(self.agent_label, 'rls')
+                if w is not None:
+                    self.stack_w = w
+            for name in (self.agent_label, 'rls', 'stack' if self.stacking else ''):
                 lam = self.window.shrink(name) if name else None
                 if lam is not None:
                     self.shrink[name] = lam
@@ -377,7 +386,13 @@ class OnlineIdentifier:
             out['rls'] = self.rls.predict(s)
         if self.agent is not None and self.agent.ready:
             out[self.agent_label] = np.asarray(self.agent.predict(s), dtype=float).reshape(3)
-        out['persistence'] = np.asarray(s, dtype=float)[:3].copy()
+        base = np.asarray(s, dtype=float)[:3].copy()
+        if self.stack_w is not None and 'rls' in out and self.agent_label in out:
+            w = self.stack_w
+            out['stack'] = base + w[:, 0] * (out[self.agent_label] - base) + w[:, 1] * (
+                out['rls'] - base
+            )
+        out['persistence'] = base
         return out
 
     def _published_name(self, preds) -> Optional[str]:
@@ -419,6 +434,13 @@ class OnlineIdentifier:
             predictors['rls'] = self.rls.predict
         if self.agent is not None and self.agent.ready:
             predictors[self.agent_label] = self.agent.predict
+        if self.stack_w is not None and 'rls' in predictors and self.agent_label in predictors:
+
+            def stack(x, w=self.stack_w, fa=predictors[self.agent_label], fb=self.rls.predict):
+                x3 = np.asarray(x, dtype=float)[..., :3]
+                return x3 + w[:, 0] * (fa(x) - x3) + w[:, 1] * (fb(x) - x3)
+
+            predictors['stack'] = stack
         name = self.last_published_method
         if name in predictors or name == 'persistence':
             base = predictors.get(name, lambda x: np.asarray(x, dtype=float)[..., :3])
@@ -517,6 +539,7 @@ class OnlineIdentifier:
         self._pending, self._pending_t = {}, None
         self._todo = None
         self.shrink = {}
+        self.stack_w = None
         self._recent.clear()
 
     def close(self) -> None:

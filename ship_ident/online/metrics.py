@@ -114,6 +114,44 @@ class WindowMetrics:
             np.sum(dy * df, axis=0), np.sum(df * df, axis=0), np.sum(e[ok] ** 2, axis=0)
         )
 
+    def stack_weights(self, a: str, b: str, min_rows: int = 50) -> Optional[np.ndarray]:
+        """
+        Return the non-negative weights (3, 2) of two predictors' increments, per DOF.
+
+        They minimise ``sum (dy - w_a df_a - w_b df_b)^2`` over the window rows where both
+        predicted (stacked regression with non-negative weights, Breiman 1996, Machine Learning
+        24: 49-64); None with fewer than ``min_rows`` such rows.
+        """
+        ra, rb = self._rows(a), self._rows(b)
+        if ra is None or rb is None:
+            return None
+        ok = ra[0] & rb[0]
+        if np.count_nonzero(ok) < min_rows:
+            return None
+        dy = self._incr[: self._n][ok]
+        fa = ra[1][ok] + dy
+        fb = rb[1][ok] + dy
+        out = np.zeros((3, 2))
+        for d in range(3):
+            x, y, t = fa[:, d], fb[:, d], dy[:, d]
+            G = np.array([[x @ x, x @ y], [x @ y, y @ y]])
+            c = np.array([x @ t, y @ t])
+            w = None
+            det = G[0, 0] * G[1, 1] - G[0, 1] ** 2
+            if det > 1e-12 * max(G[0, 0] * G[1, 1], 1e-300):
+                w = np.array([G[1, 1] * c[0] - G[0, 1] * c[1], G[0, 0] * c[1] - G[0, 1] * c[0]])
+                w = w / det
+            if w is None or np.any(w < 0):  # the best of the one-predictor fits (or none)
+                cands = [np.zeros(2)]
+                for i in range(2):
+                    if G[i, i] > 0 and c[i] > 0:
+                        v = np.zeros(2)
+                        v[i] = c[i] / G[i, i]
+                        cands.append(v)
+                w = min(cands, key=lambda v: v @ G @ v - 2.0 * c @ v)
+            out[d] = w
+        return out
+
     def metrics(self, name: str, scale: Optional[np.ndarray] = None) -> Optional[dict]:
         """
         Return the window metrics of ``name``.
