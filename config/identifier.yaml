@@ -7,7 +7,7 @@ identifier:
     dt: 0.0                  # transition interval (s); 0 = the stream's median interval (or the resumed model's)
     warmup_samples: 500      # transitions before the agent fixes its scaler and before publishing
     updates_per_sample: 0.0  # agent updates per transition; 0 = as many as the training worker can
-    method: per-ddpg         # published: per-ddpg | rls | best (lower window RMSE, with hysteresis)
+    method: best             # published: best (agent, rls, stack, persistence: lower window RMSE, with hysteresis) | per-ddpg | rls
     shrink_to_persistence: true  # publish s + lambda (f(s) - s), lambda per DOF from the window: never worse than persistence
     diagnostics_horizon_s: 5.0   # horizon (s) of the rolling rollout skill on /diagnostics; 0 = off
     agent: per-ddpg          # trained online: per-ddpg | per-ddpg-faithful | ddpg | none

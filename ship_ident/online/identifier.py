@@ -43,7 +43,7 @@ class OnlineConfig:
         300  # transitions before the agent's scaler is fixed and publishing starts
     )
     updates_per_sample: float = 0.0  # agent updates per transition; 0 = as many as the worker can
-    method: str = 'per-ddpg'  # published: per-ddpg (the agent) | rls | best
+    method: str = 'best'  # published: best (agent, rls, stack, persistence) | per-ddpg | rls
     agent: str = 'per-ddpg'  # the learning agent trained in the worker ('' = none)
     agent_hyperparameters: dict = field(default_factory=dict)
     rls_hyperparameters: dict = field(default_factory=dict)

@@ -134,10 +134,10 @@ PARAMETERS = (
     ),
     params.ParamSpec(
         'method',
-        'per-ddpg',
-        'what ship/prediction publishes: the learning agent (per-ddpg), '
-        'recursive least squares (rls), or best = the lower window RMSE, switched with '
-        'hysteresis; may be changed while running',
+        'best',
+        'what ship/prediction publishes: best = the candidate (the agent, rls, their stack, '
+        'persistence) of the lower window RMSE, switched with hysteresis; or the learning '
+        'agent (per-ddpg) or recursive least squares (rls) alone; may be changed while running',
         choices=('per-ddpg', 'rls', 'best'),
     ),
     params.ParamSpec(
