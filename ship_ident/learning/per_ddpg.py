@@ -1251,46 +1251,29 @@ class PerDdpg(Method):
         problems = [p for k in cls._NETS for p in check_arrays(tensors, k, shapes[k])]
         expected = {f'{k}.{n}' for k in cls._NETS for n in shapes[k]}
         has_base = config.get('base', False)  # older models: none
+        clip = config.get('base_clip', False)  # offline bases and older models: none
+        base_shapes = {}
         if not isinstance(has_base, bool):
             problems.append(f'config base must be true or false, got {has_base!r:.40}')
         elif has_base:
-            W = tensors.get('base.W')
-            if W is None:
-                problems.append('config base is true but there is no base.W tensor')
-            else:
-                W = np.asarray(W, dtype=float)
-                if W.shape != (N_BASE, ACTION_DIM) or not np.all(np.isfinite(W)):
-                    problems.append(
-                        f'base.W must be {N_BASE} x {ACTION_DIM} finite numbers, got shape '
-                        f'{W.shape}'
-                    )
-                else:
-                    obj.base_W = W.copy()
-        clip = config.get('base_clip', False)  # offline bases and older models: none
+            base_shapes['W'] = (N_BASE, ACTION_DIM)
         if not isinstance(clip, bool) or (clip and has_base is not True):
             problems.append(
                 f'config base_clip must be false, or true with a base, got {clip!r:.40}'
             )
         elif clip:
-            lo, hi = tensors.get('base.lo'), tensors.get('base.hi')
-            if lo is None or hi is None:
-                problems.append('config base_clip is true but base.lo or base.hi is missing')
-            else:
-                lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
-                if (
-                    lo.shape != (STATE_DIM,)
-                    or hi.shape != (STATE_DIM,)
-                    or not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
-                    or np.any(lo > hi)
-                ):
-                    problems.append(
-                        f'base.lo and base.hi must be {STATE_DIM} finite numbers each, lo <= hi'
-                    )
-                else:
-                    obj.base_lo, obj.base_hi = lo.copy(), hi.copy()
-        known = ({'base.W'} if has_base is True else set()) | (
-            {'base.lo', 'base.hi'} if clip is True and has_base is True else set()
-        )
+            base_shapes.update(lo=(STATE_DIM,), hi=(STATE_DIM,))
+        bad = check_arrays(tensors, 'base', base_shapes)
+        problems += bad
+        if base_shapes and not bad:
+            obj.base_W = np.asarray(tensors['base.W'], dtype=float).copy()
+            if clip:
+                lo = np.asarray(tensors['base.lo'], dtype=float).copy()
+                hi = np.asarray(tensors['base.hi'], dtype=float).copy()
+                if np.any(lo > hi):
+                    problems.append('tensors base.lo and base.hi must hold lo <= hi')
+                obj.base_lo, obj.base_hi = lo, hi
+        known = {f'base.{k}' for k in base_shapes}
         extra = sorted(set(tensors) - expected - known)
         if extra:
             problems.append(f'unexpected tensor(s) {", ".join(extra[:5])}')

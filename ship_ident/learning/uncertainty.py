@@ -52,7 +52,7 @@ import numpy as np
 
 from ship_ident.learning.base import Method, MethodError, make_method, method_class
 from ship_ident.learning.numpy_nets import ACTIVATION_FNS
-from ship_ident.learning.per_ddpg import ACTION_DIM, N_BASE, base_features, base_si_coefficients
+from ship_ident.learning.per_ddpg import ACTION_DIM, N_BASE, base_features
 from ship_ident.learning.scaler import MaxAbsScaler, ScalerError
 
 N_OUT = 3
@@ -139,7 +139,9 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
         return None
     first = members[0]
     if all(hasattr(m, '_si_predictor') for m in members):  # the per-ddpg family
-        acts = [m._si_predictor() for m in members]
+        if any(getattr(m, 'base_lo', None) is not None for m in members):
+            return None  # an online base clips its inputs: each member's own predict
+        acts = [m._si_predictor() for m in members]  # also folds each base into m._base_si_W
         heads = {a.head for a in acts}
         params = {m.hp.parameterisation for m in members}
         activations = {a.activation for a in acts}
@@ -155,15 +157,11 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
         b = [np.stack([a.b[i] for a in acts])[:, None, :] for i in range(len(acts[0].W))]
         mul = np.stack([m._out_scale for m in members])[:, None, :] if absolute else None
         act = ACTIVATION_FNS[activations.pop()]
-        if any(getattr(m, 'base_lo', None) is not None for m in members):
-            return None  # an online base clips its inputs: each member's own predict
         base = None
-        if any(getattr(m, 'base_W', None) is not None for m in members):
+        if any(m._base_si_W is not None for m in members):
             base = np.stack(
                 [
-                    base_si_coefficients(m.base_W, m.scaler.scale, m._out_scale * m.shrink)
-                    if m.base_W is not None
-                    else np.zeros((N_BASE, ACTION_DIM))
+                    m._base_si_W if m._base_si_W is not None else np.zeros((N_BASE, ACTION_DIM))
                     for m in members
                 ]
             )

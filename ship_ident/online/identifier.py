@@ -386,14 +386,16 @@ class OnlineIdentifier:
             out['rls'] = self.rls.predict(s)
         if self.agent is not None and self.agent.ready:
             out[self.agent_label] = np.asarray(self.agent.predict(s), dtype=float).reshape(3)
-        base = np.asarray(s, dtype=float)[:3].copy()
         if self.stack_w is not None and 'rls' in out and self.agent_label in out:
-            w = self.stack_w
-            out['stack'] = base + w[:, 0] * (out[self.agent_label] - base) + w[:, 1] * (
-                out['rls'] - base
-            )
-        out['persistence'] = base
+            out['stack'] = self._stack(s, out[self.agent_label], out['rls'])
+        out['persistence'] = np.asarray(s, dtype=float)[:3].copy()
         return out
+
+    def _stack(self, s, f_agent, f_rls) -> np.ndarray:
+        """Return the stack's prediction from the agent's and RLS's (one state or a batch)."""
+        x3 = np.asarray(s, dtype=float)[..., :3]
+        w = self.stack_w
+        return x3 + w[:, 0] * (f_agent - x3) + w[:, 1] * (f_rls - x3)
 
     def _published_name(self, preds) -> Optional[str]:
         m = self.config.method
@@ -435,12 +437,8 @@ class OnlineIdentifier:
         if self.agent is not None and self.agent.ready:
             predictors[self.agent_label] = self.agent.predict
         if self.stack_w is not None and 'rls' in predictors and self.agent_label in predictors:
-
-            def stack(x, w=self.stack_w, fa=predictors[self.agent_label], fb=self.rls.predict):
-                x3 = np.asarray(x, dtype=float)[..., :3]
-                return x3 + w[:, 0] * (fa(x) - x3) + w[:, 1] * (fb(x) - x3)
-
-            predictors['stack'] = stack
+            fa, fb = predictors[self.agent_label], predictors['rls']
+            predictors['stack'] = lambda x: self._stack(x, fa(x), fb(x))
         name = self.last_published_method
         if name in predictors or name == 'persistence':
             base = predictors.get(name, lambda x: np.asarray(x, dtype=float)[..., :3])

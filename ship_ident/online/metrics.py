@@ -120,7 +120,9 @@ class WindowMetrics:
 
         They minimise ``sum (dy - w_a df_a - w_b df_b)^2`` over the window rows where both
         predicted (stacked regression with non-negative weights, Breiman 1996, Machine Learning
-        24: 49-64); None with fewer than ``min_rows`` such rows.
+        24: 49-64); None with fewer than ``min_rows`` such rows. Two unknowns per DOF: solved in
+        closed form here, since ``scipy.optimize.nnls`` would load 0.4 s of scipy into the node
+        on its callback thread.
         """
         ra, rb = self._rows(a), self._rows(b)
         if ra is None or rb is None:

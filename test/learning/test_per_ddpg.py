@@ -542,7 +542,7 @@ def test_online_base_is_refitted_on_the_whole_stream():
         (cfg, {k: v for k, v in t.items() if k != 'base.hi'}, 'base.hi'),
         (cfg, dict(t, **{'base.lo': t['base.hi'] + 1}), 'lo <= hi'),
         (cfg, dict(t, **{'base.lo': np.full(3, 0.0, np.float32)}), 'base.lo'),
-        (cfg, dict(t, **{'base.hi': np.full(4, np.inf, np.float32)}), 'base.lo'),
+        (cfg, dict(t, **{'base.hi': np.full(4, np.inf, np.float32)}), 'base.hi'),
         (dict(cfg, base_clip=False), t, 'unexpected tensor'),
     ):
         with pytest.raises(MethodError, match=words):
