@@ -333,6 +333,10 @@ class _LeastSquares(Method):
         self._Pinv: Optional[np.ndarray] = None  # (A + M ridge I')^-1 and the residual covariance
         self._sigma: Optional[np.ndarray] = None
         self.theta: Optional[np.ndarray] = None
+        # block-bootstrap parameter covariance of every output (normalised units; fitted by
+        # ``fit``, None for a model learnt online or saved before it) and its block lengths
+        self.boot_cov: Optional[np.ndarray] = None
+        self.boot_lengths: Optional[List[int]] = None
         self._pending: List[Tuple[np.ndarray, np.ndarray]] = []
 
     # subclasses: feature map of normalised states
@@ -372,6 +376,9 @@ class _LeastSquares(Method):
     # Vining, *Introduction to Linear Regression Analysis*, sec. 3.5): for a new regressor phi,
     # Cov[y - theta' phi] = Sigma (1 + phi' (Phi' Phi + M ridge I')^-1 phi), with the residual
     # covariance Sigma = (T' T - B' theta - theta' B + theta' A theta) / (M - p) from the sums.
+    # That parameter covariance takes the residuals as independent; after ``fit`` the
+    # moving-block bootstrap's (learning/block_bootstrap.py) replaces it: Cov = Sigma +
+    # diag_d(phi' C_d phi), C_d the bootstrap covariance of output d's coefficients.
     @property
     def has_uncertainty(self):
         return self.ready and self.C is not None and self.count > self.n_features
@@ -408,10 +415,37 @@ class _LeastSquares(Method):
         y = Phi @ self.theta * self.scaler.scale[:N_OUT]
         if self.increment:
             y = y + x[:, :N_OUT]
-        lev = np.einsum('ij,jk,ik->i', Phi, Pinv, Phi)
         sc = self.scaler.scale[:N_OUT]
-        cov = (1.0 + lev)[:, None, None] * (sig * np.outer(sc, sc))[None]
+        if self.boot_cov is not None:
+            var = np.einsum('ij,djk,ik->id', Phi, self.boot_cov, Phi)
+            cov = np.broadcast_to(sig, (Phi.shape[0], N_OUT, N_OUT)).copy()
+            cov[:, np.arange(N_OUT), np.arange(N_OUT)] += np.maximum(var, 0.0)
+            cov *= np.outer(sc, sc)[None]
+        else:
+            lev = np.einsum('ij,jk,ik->i', Phi, Pinv, Phi)
+            cov = (1.0 + lev)[:, None, None] * (sig * np.outer(sc, sc))[None]
         return (y[0], cov[0]) if single else (y, cov)
+
+    def _fit_boot(self, S, Y):
+        """Fit :attr:`boot_cov` on the transitions (in time order) the model was fitted on."""
+        from ship_ident.learning.block_bootstrap import BlockBootstrapError, parameter_covariance
+
+        self.boot_cov = self.boot_lengths = None
+        if self.C is None or self.theta is None:
+            return
+        reg = np.full(self.n_features, self.ridge)
+        reg[0] = 0.0
+        try:
+            cov, lengths = parameter_covariance(
+                self.features(self.scaler.transform(S)),
+                self._targets(S, Y),
+                self.theta,
+                reg,
+                seed=self.seed,
+            )
+        except BlockBootstrapError:
+            return  # too few transitions: the independent-residual covariance
+        self.boot_cov, self.boot_lengths = cov, [int(v) for v in lengths]
 
     def fit(self, S, S_next, budget_s=None, callback=None):
         from ship_ident.learning import holdout
@@ -439,6 +473,7 @@ class _LeastSquares(Method):
                 self.shrink = holdout.shrink_factors(S[held], Y[held], self.predict(S[held]))
         self._restart(S, Y)
         self._solve()
+        self._fit_boot(S, Y)
         Tn = self._targets(S, Y)
         resid = self.features(self.scaler.transform(S)) @ self.theta - Tn
         log = {
@@ -449,6 +484,7 @@ class _LeastSquares(Method):
             'held_out': int(held.sum()),
             'holdout_scores': {f'{k:g}': v for k, v in scores.items()},
             'shrink': [float(x) for x in self.shrink],
+            'bootstrap_block_lengths': self.boot_lengths,
         }
         if callback is not None:
             callback(dict(log, step=1))
@@ -515,6 +551,9 @@ class _LeastSquares(Method):
         tensors = {'A': self.A.copy(), 'B': self.B.copy()}
         if self.C is not None:
             tensors['C'] = self.C.copy()
+        if self.boot_cov is not None:
+            tensors['boot_cov'] = self.boot_cov.copy()
+            config['boot_block_lengths'] = list(self.boot_lengths)
         if self.theta is not None:
             tensors['theta'] = self.theta.copy()
         return config, tensors
@@ -541,7 +580,26 @@ class _LeastSquares(Method):
             expected['theta'] = (p, N_OUT)
         if 'C' in tensors:
             expected['C'] = (N_OUT, N_OUT)
+        if 'boot_cov' in tensors:
+            expected['boot_cov'] = (N_OUT, p, p)
         _check_tensors(tensors, expected)
+        if 'boot_cov' in tensors:
+            from ship_ident.learning.block_bootstrap import BlockBootstrapError, check_covariance
+
+            lengths = config.get('boot_block_lengths')
+            try:
+                m.boot_cov = check_covariance(tensors['boot_cov'], p).copy()
+            except BlockBootstrapError as exc:
+                raise MethodError(f'{cls.name}: {exc}') from None
+            if (
+                not isinstance(lengths, list)
+                or len(lengths) != N_OUT
+                or not all(isinstance(v, int) and v >= 1 for v in lengths)
+            ):
+                raise MethodError(
+                    f'{cls.name}: boot_block_lengths must be 3 integers >= 1, got {lengths!r:.60}'
+                )
+            m.boot_lengths = list(lengths)
         m.A = np.array(tensors['A'], dtype=float)
         m.B = np.array(tensors['B'], dtype=float)
         # a model saved before the residual sums were kept loads without uncertainty

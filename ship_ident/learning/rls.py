@@ -157,6 +157,10 @@ class RLS(Method):
         # e e' / (1 + phi' P phi) over the a-priori errors e, and the sum of the weights
         self.noise_S: Optional[np.ndarray] = np.zeros((N_OUT, N_OUT))
         self.noise_w = 0.0
+        # block-bootstrap covariance of every output's coefficients (normalised units), fitted by
+        # an offline ``fit`` (learning/block_bootstrap.py); None when learnt online only
+        self.boot_cov: Optional[np.ndarray] = None
+        self.boot_lengths: Optional[list] = None
         self._buffer = []  # the first transitions, until the scale is fitted on them
 
     def hyperparameters(self) -> dict:
@@ -185,6 +189,10 @@ class RLS(Method):
         self.P = self.P * d[:, None] * d[None, :]
         if self.noise_S is not None:
             self.noise_S = self.noise_S * np.outer(out_ratio, out_ratio)
+        if self.boot_cov is not None:  # theta'_:k = D theta_:k s_k / s'_k
+            self.boot_cov = (
+                self.boot_cov * np.outer(d, d)[None] * (out_ratio**2)[:, None, None]
+            )
         self.scaler = MaxAbsScaler(new_scale)
         self.n_rescales += 1
 
@@ -282,11 +290,41 @@ class RLS(Method):
         t0 = time.perf_counter()
         for i in range(S.shape[0]):
             self.observe(S[i], S_next[i])
+        self._fit_boot(S, S_next)
         return {
             'method': self.name,
             'n_transitions': int(S.shape[0]),
             't_time_s': time.perf_counter() - t0,
+            'bootstrap_block_lengths': self.boot_lengths,
         }
+
+    def _fit_boot(self, S: np.ndarray, S_next: np.ndarray) -> None:
+        """
+        Fit :attr:`boot_cov` on the transitions of an offline ``fit``, in time order.
+
+        The resampled fits are the forgetting-weighted least squares RLS solves (weights
+        ``lambda^(n-1-t)``, the prior ``P0^-1`` as ridge) in the final scale.
+        """
+        from ship_ident.learning.block_bootstrap import BlockBootstrapError, parameter_covariance
+
+        self.boot_cov = self.boot_lengths = None
+        if not self.scaler.fitted or self.noise_S is None:
+            return
+        sc = self.scaler.scale
+        n = S.shape[0]
+        w = self.forgetting ** np.arange(n - 1, -1, -1, dtype=float)
+        try:
+            cov, lengths = parameter_covariance(
+                poly3_features(S / sc),
+                (S_next[:, :N_OUT] - S[:, :N_OUT]) / sc[:N_OUT],
+                self.theta,
+                np.full(N_FEATURES, 1.0 / (self.p0 * float(w.sum()))),
+                weights=w,
+                seed=self.seed,
+            )
+        except BlockBootstrapError:
+            return  # too few transitions: the independent-residual covariance
+        self.boot_cov, self.boot_lengths = cov, [int(v) for v in lengths]
 
     @property
     def ready(self) -> bool:
@@ -332,8 +370,15 @@ class RLS(Method):
         sc = self.scaler.scale
         phi = poly3_features(s / sc)
         mean = s[..., :N_OUT] + (phi @ self.theta) * sc[:N_OUT]
-        lev = np.einsum('...i,ij,...j->...', phi, self.P, phi)
         sig = self.noise_covariance() * np.outer(sc[:N_OUT], sc[:N_OUT])
+        if self.boot_cov is not None:
+            # the block bootstrap's parameter covariance instead of the independent-residual one
+            var = np.einsum('...i,dij,...j->...d', phi, self.boot_cov, phi) * sc[:N_OUT] ** 2
+            cov = np.broadcast_to(sig, var.shape + (N_OUT,)).copy()
+            idx = np.arange(N_OUT)
+            cov[..., idx, idx] += np.maximum(var, 0.0)
+            return mean, cov
+        lev = np.einsum('...i,ij,...j->...', phi, self.P, phi)
         cov = (1.0 + np.asarray(lev))[..., None, None] * sig
         return mean, cov
 
@@ -355,6 +400,9 @@ class RLS(Method):
         if self.noise_S is not None:
             tensors['noise_S'] = self.noise_S.copy()
             cfg['noise_w'] = float(self.noise_w)
+        if self.boot_cov is not None:
+            tensors['boot_cov'] = self.boot_cov.copy()
+            cfg['boot_block_lengths'] = list(self.boot_lengths)
         return cfg, tensors
 
     @classmethod
@@ -406,5 +454,22 @@ class RLS(Method):
         else:  # saved before the noise covariance was kept: no uncertainty
             obj.noise_S = None
             obj.noise_w = 0.0
+        if 'boot_cov' in tensors:
+            from ship_ident.learning.block_bootstrap import BlockBootstrapError, check_covariance
+
+            lengths = config.get('boot_block_lengths')
+            try:
+                obj.boot_cov = check_covariance(tensors['boot_cov'], N_FEATURES).copy()
+            except BlockBootstrapError as exc:
+                raise MethodError(f'rls: {exc}') from None
+            if (
+                not isinstance(lengths, list)
+                or len(lengths) != N_OUT
+                or not all(isinstance(v, int) and v >= 1 for v in lengths)
+            ):
+                raise MethodError(
+                    f'rls: boot_block_lengths must be 3 integers >= 1, got {lengths!r:.60}'
+                )
+            obj.boot_lengths = list(lengths)
         obj.n_seen = int(config.get('n_seen', 0))
         return obj

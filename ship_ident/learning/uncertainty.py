@@ -51,6 +51,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from ship_ident.learning.base import Method, MethodError, make_method, method_class
+from ship_ident.learning.block_bootstrap import moving_block_indices
 from ship_ident.learning.numpy_nets import ACTIVATION_FNS
 from ship_ident.learning.per_ddpg import ACTION_DIM, N_BASE, base_features
 from ship_ident.learning.scaler import MaxAbsScaler, ScalerError
@@ -199,11 +200,14 @@ class Ensemble(Method):
     """
     K members of one method; mean = the members' mean, covariance = spread + noise.
 
-    ``bootstrap``: each member learns from a resample (with replacement, time order kept) of the
-    transitions; sequence models (``context_length`` > 1) need whole histories and differ by seed
-    only. ``budget_s`` is each member's (T-time K times that of one model; measured: the mean of
-    members trained on budget_s / K each predicts much worse than one model trained on budget_s,
-    docs/uncertainty.md); ``split_budget=True`` splits it evenly instead. Without a budget every
+    ``bootstrap``: each member learns from a moving-block resample of the transitions (Künsch
+    1989: whole blocks of consecutive transitions drawn with replacement, so that a member misses
+    whole stretches of the manoeuvre, not single samples its neighbours stand in for), the block
+    length chosen by :func:`pilot_block_length`; sequence models (``context_length`` > 1) need
+    whole histories and differ by seed only. ``budget_s`` is each member's (T-time K times that
+    of one model; measured: the mean of members trained on budget_s / K each predicts much worse
+    than one model trained on budget_s, docs/uncertainty.md); ``split_budget=True`` splits it
+    evenly instead. Without a budget every
     member uses the method's own default budget (divided by K when split), or its own stopping rule
     (``max_steps``) when it has none.
     """
@@ -235,6 +239,7 @@ class Ensemble(Method):
         ]
         self.context_length = int(getattr(self.members[0], 'context_length', 1) or 1)
         self.noise_cov: Optional[np.ndarray] = None  # SI (3, 3)
+        self.block_length: Optional[int] = None  # of the members' resamples (fit)
         self._stack: Optional[_Stack] = None
         self._stack_built = False
 
@@ -289,9 +294,11 @@ class Ensemble(Method):
                 per_budget = float(own) / share
         logs, second = [], np.zeros((N_OUT, N_OUT))
         t0 = time.perf_counter()
+        resample = self.bootstrap and self.k > 1 and self.context_length == 1
+        self.block_length = pilot_block_length(S, S_next) if resample else None
         for i, m in enumerate(self.members):
-            if self.bootstrap and self.k > 1 and self.context_length == 1:
-                idx = np.sort(rng.integers(0, M, M))
+            if resample:
+                idx = np.sort(moving_block_indices(M, self.block_length, rng))  # time order
             else:
                 idx = np.arange(M)
             if hasattr(m, '_torch_nets'):
@@ -315,6 +322,7 @@ class Ensemble(Method):
             'ensemble': {
                 'k': self.k,
                 'bootstrap': self.bootstrap,
+                'block_length': self.block_length,
                 'split_budget': self.split_budget,
                 'member_budget_s': per_budget,
                 'wall_s': time.perf_counter() - t0,
@@ -455,6 +463,7 @@ class Ensemble(Method):
                 'base': self.base,
                 'k': self.k,
                 'bootstrap': self.bootstrap,
+                'block_length': self.block_length,
                 'split_budget': self.split_budget,
                 'hyperparameters': self.hyperparameters,
             },
@@ -492,6 +501,8 @@ class Ensemble(Method):
         Method.__init__(obj, seed=int(config.get('seed', 0)))
         obj.base, obj.name, obj.k = base, base, k
         obj.bootstrap = bool(e.get('bootstrap', True))
+        bl = e.get('block_length')
+        obj.block_length = bl if isinstance(bl, int) and bl >= 1 else None
         obj.split_budget = bool(e.get('split_budget', False))
         obj.hyperparameters = dict(e.get('hyperparameters') or {})
         known = {'noise_cov'} | {
@@ -519,6 +530,26 @@ class Ensemble(Method):
         obj.context_length = int(getattr(obj.members[0], 'context_length', 1) or 1)
         obj._stack, obj._stack_built = None, False
         return obj
+
+
+def pilot_block_length(S: np.ndarray, S_next: np.ndarray) -> int:
+    """
+    Return the moving-block length of an ensemble's resamples.
+
+    Politis & White's (2004) automatic choice (:func:`block_bootstrap.block_length`) on the
+    residuals of a cubic least-squares pilot (``poly3``, fitted in well under a second) of the same
+    transitions, the longest of u, v, r: the time over which a model's error persists. 1 (the
+    ordinary bootstrap) when the pilot cannot be fitted.
+    """
+    from ship_ident.learning.block_bootstrap import BlockBootstrapError, block_length
+
+    try:
+        pilot = make_method('poly3', shrink=False, holdout_fraction=0.0)
+        pilot.fit(S, S_next)
+        e = np.asarray(pilot.predict(S), dtype=float) - S_next[:, :N_OUT]
+        return max(int(round(block_length(e[:, d]))) for d in range(N_OUT))
+    except (MethodError, BlockBootstrapError, np.linalg.LinAlgError):
+        return 1
 
 
 def is_ensemble_config(config) -> bool:

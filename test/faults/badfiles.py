@@ -188,6 +188,17 @@ def bad_model_dirs(tmp: Path):
         [('rollout scale',)],
         edit_meta=lambda m: m['uncertainty']['calibration'].update(rollout_scale=[1.0, -2.0, 3.0]),
     )
+    # the block-bootstrap parameter covariance (rls fitted offline) and its block lengths
+    neg = dict(tensors, boot_cov=-np.abs(tensors['boot_cov']))
+    add('negative_boot_cov', [('boot_cov', 'negative')], weights=_safetensors(neg))
+    asym = dict(tensors, boot_cov=tensors['boot_cov'].copy())
+    asym['boot_cov'][2, 0, 1] += 1.0 + abs(float(asym['boot_cov'][2, 0, 1]))
+    add('asymmetric_boot_cov', [('boot_cov', 'symmetric')], weights=_safetensors(asym))
+    add(
+        'bad_boot_block_lengths',
+        [('boot_block_lengths',)],
+        edit_meta=lambda m: m['config'].update(boot_block_lengths=[0, 1, 'x']),
+    )
     add(
         'config_garbage',
         [('rls', 'model', 'config')],

@@ -1,0 +1,153 @@
+"""
+Least-squares parameter covariance on serially dependent data, by the moving-block bootstrap.
+
+The textbook predictive variance of least squares, ``Σ (1 + φᵀ P φ)``, takes the residuals as
+independent: the parameter covariance ``Σ P`` shrinks as 1 / n. On a manoeuvre the residuals are
+not independent: a model that is wrong in a region of the state space is wrong at every sample of
+the seconds it spends there (on the KVLCC2 model tests the one-step error of r has a lag-1
+autocorrelation of 1.00 and 0.6-0.95 one second later), so n samples hold far fewer independent
+looks at the model error, and ``Σ P`` is too small exactly where the model extrapolates.
+
+The moving-block bootstrap (Künsch 1989, Ann. Statist. 17(3) 1217; Lahiri 2003, *Resampling
+Methods for Dependent Data*, ch. 2) resamples whole blocks of consecutive transitions, so that each
+resample keeps the dependence within a block. The least-squares fits on ``n_boot`` such resamples
+give the parameter covariance of every output (the sample covariance of their coefficients). The
+block length of each output is the automatic choice of Politis & White (2004, Econometric Rev.
+23(1) 53; the correction of Patton, Politis & White 2009, ibid. 28(4) 372) from the residuals of
+the fit on all data: about 1 when they are white (the bootstrap is then the ordinary one and the
+covariance about ``Σ P``), long when the model error persists.
+
+Pure NumPy; used by ``arx``, ``poly3`` and (fitted offline) ``rls``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence
+
+import numpy as np
+
+#: bootstrap resamples per block length (the covariance of 35 coefficients is a sample covariance
+#: of this many fits; 50 keeps its relative error near 1 / sqrt(25) = 20 % at a few ms per fit)
+N_BOOT = 50
+
+
+class BlockBootstrapError(ValueError):
+    """Bad input to the block bootstrap (too few samples, wrong shapes, non-finite values)."""
+
+
+def block_length(x: np.ndarray) -> float:
+    """
+    Politis & White's (2004) automatic block length of a series for the moving-block bootstrap.
+
+    ``b = (2 G² / D)^(1/3) n^(1/3)`` with the flat-top lag window estimates
+    ``G = Σ λ(k/M) |k| R(k)`` and ``D = 4/3 g(0)²``, ``g(0) = Σ λ(k/M) R(k)`` (Patton, Politis &
+    White 2009 for the moving-block constant), ``M = 2 m̂``, ``m̂`` the first lag after which
+    ``K_n = max(5, sqrt(log10 n))`` autocorrelations in a row are inside ``±2 sqrt(log10 n / n)``.
+    Capped at ``min(3 sqrt(n), n / 3)``; a constant series has length 1.
+    """
+    x = np.asarray(x, dtype=float).ravel()
+    n = x.size
+    if n < 8 or not np.all(np.isfinite(x)):
+        raise BlockBootstrapError(f'block length needs >= 8 finite samples, got {n}')
+    x = x - x.mean()
+    var = float(x @ x) / n
+    if not var > 0.0:
+        return 1.0
+    kn = max(5, int(math.ceil(math.sqrt(math.log10(n)))))
+    mmax = min(int(math.ceil(math.sqrt(n))) + kn, n - 1)
+    R = np.array([float(x[: n - k] @ x[k:]) / n for k in range(mmax + 1)])
+    rho = np.abs(R / var)
+    thr = 2.0 * math.sqrt(math.log10(n) / n)
+    m_hat = mmax
+    for m in range(1, mmax - kn + 1):
+        if np.all(rho[m + 1:m + kn + 1] < thr):
+            m_hat = m
+            break
+    M = min(2 * m_hat, mmax)
+    k = np.arange(-M, M + 1)
+    t = np.abs(k) / M
+    lam = np.where(t <= 0.5, 1.0, np.where(t <= 1.0, 2.0 * (1.0 - t), 0.0))
+    Rk = R[np.abs(k)]
+    G = float(np.sum(lam * np.abs(k) * Rk))
+    g0 = float(np.sum(lam * Rk))
+    if not g0 > 0.0:
+        return 1.0
+    b = (2.0 * G * G / (4.0 / 3.0 * g0 * g0)) ** (1.0 / 3.0) * n ** (1.0 / 3.0)
+    return float(min(max(b, 1.0), 3.0 * math.sqrt(n), n / 3.0))
+
+
+def moving_block_indices(n: int, length: int, rng: np.random.Generator) -> np.ndarray:
+    """Return the indices of a moving-block resample of ``n`` samples (ceil(n / length) blocks)."""
+    length = int(max(1, min(int(length), n)))
+    starts = rng.integers(0, n - length + 1, int(math.ceil(n / length)))
+    return (starts[:, None] + np.arange(length)[None, :]).ravel()[:n]
+
+
+def parameter_covariance(
+    Phi: np.ndarray,
+    T: np.ndarray,
+    theta: np.ndarray,
+    ridge: Sequence[float],
+    weights: Optional[np.ndarray] = None,
+    n_boot: int = N_BOOT,
+    seed: int = 0,
+):
+    """
+    Block-bootstrap covariance of the least-squares coefficients of every output.
+
+    ``Phi`` (n, p) are the features of the transitions in time order, ``T`` (n, q) the targets,
+    ``theta`` (p, q) the fit on all of them (its residuals choose the block lengths), ``ridge``
+    (p,) what is added to the diagonal of ``Σ w φ φᵀ / Σ w`` (the fit's own regularisation),
+    ``weights`` (n,) per-sample weights (RLS's forgetting; default 1). Returns ``(cov (q, p, p),
+    block lengths (q,))``: ``cov[d]`` the sample covariance of column ``d`` of the ``n_boot``
+    coefficient matrices fitted on moving-block resamples of length ``block lengths[d]``.
+    """
+    Phi = np.asarray(Phi, dtype=float)
+    T = np.asarray(T, dtype=float)
+    n, p = Phi.shape
+    q = T.shape[1]
+    if T.shape[0] != n or theta.shape != (p, q) or n < max(8, 2 * p) or n_boot < 2:
+        raise BlockBootstrapError(
+            f'block bootstrap needs (n, p) features and (n, q) targets with n >= {max(8, 2 * p)} '
+            f'and >= 2 resamples; got {Phi.shape}, {T.shape}, theta {np.shape(theta)}, {n_boot}'
+        )
+    if not (np.all(np.isfinite(Phi)) and np.all(np.isfinite(T))):
+        raise BlockBootstrapError('block bootstrap: NaN or infinite features or targets')
+    w = np.ones(n) if weights is None else np.asarray(weights, dtype=float)
+    resid = T - Phi @ theta
+    lengths = np.array([int(round(block_length(resid[:, d]))) for d in range(q)])
+    reg = np.diag(np.asarray(ridge, dtype=float))
+    rng = np.random.default_rng(seed)
+    cov = np.zeros((q, p, p))
+    for L in sorted(set(lengths.tolist())):
+        cols = np.flatnonzero(lengths == L)
+        ths = np.empty((n_boot, p, cols.size))
+        for b in range(n_boot):
+            idx = moving_block_indices(n, L, rng)
+            wb = w[idx]
+            Pw = Phi[idx] * wb[:, None]
+            sw = float(wb.sum())
+            A = Pw.T @ Phi[idx] / sw + reg
+            B = Pw.T @ T[idx][:, cols] / sw
+            try:
+                ths[b] = np.linalg.solve(A, B)
+            except np.linalg.LinAlgError:
+                ths[b] = np.linalg.lstsq(A, B, rcond=None)[0]
+        D = ths - ths.mean(axis=0)
+        for j, d in enumerate(cols):
+            cov[d] = D[:, :, j].T @ D[:, :, j] / (n_boot - 1)
+    return 0.5 * (cov + np.swapaxes(cov, 1, 2)), lengths
+
+
+def check_covariance(cov, p: int, q: int = 3, what: str = 'boot_cov') -> np.ndarray:
+    """Check a saved parameter covariance: finite, (q, p, p), symmetric, no negative variances."""
+    a = np.asarray(cov, dtype=float)
+    if a.shape != (q, p, p) or not np.all(np.isfinite(a)):
+        raise BlockBootstrapError(f'tensor {what} must be a finite ({q}, {p}, {p}) array')
+    tol = 1e-12 * max(1.0, float(np.abs(a).max()))
+    if not np.allclose(a, np.swapaxes(a, 1, 2), rtol=1e-6, atol=tol):
+        raise BlockBootstrapError(f'tensor {what} is not symmetric')
+    if np.any(np.diagonal(a, axis1=1, axis2=2) < 0):
+        raise BlockBootstrapError(f'tensor {what} has a negative variance')
+    return a
