@@ -142,12 +142,15 @@ class _Draws:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Sample the next [u, v, r] (N, 3) of inputs ``x`` (N, 4); N a multiple of J."""
         n = x.shape[0]
-        if self.ens is not None:
-            mean = self.ens.own_member_predictions(x.reshape(self.ens.k, -1, 4)).reshape(n, 3)
-            return mean + self.rng.standard_normal((n, 3)) @ self.noise_L.T
-        mean, cov = self.method.predict_dist(x)
-        z = np.einsum('jab,jb->ja', _noise_chol(cov), self.rng.standard_normal((n, 3)))
-        return mean + z * self.c
+        # a sampled run that left the model's range overflows: it is counted as diverged by its
+        # state (free run) or falls outside the band (horizons), without a warning per step
+        with np.errstate(over='ignore', invalid='ignore'):
+            if self.ens is not None:
+                mean = self.ens.own_member_predictions(x.reshape(self.ens.k, -1, 4)).reshape(n, 3)
+                return mean + self.rng.standard_normal((n, 3)) @ self.noise_L.T
+            mean, cov = self.method.predict_dist(x)
+            z = np.einsum('jab,jb->ja', _noise_chol(cov), self.rng.standard_normal((n, 3)))
+            return mean + z * self.c
 
 
 def sample_free_run(
@@ -363,8 +366,10 @@ def horizon_summary(
             idx = starts + k
             dtk = tr.t[idx + 1] - tr.t[idx]
             u, v, r = S[..., 0], S[..., 1], S[..., 2]
-            c, sn = np.cos(ps), np.sin(ps)
-            px, py, ps = px + (u * c - v * sn) * dtk, py + (u * sn + v * c) * dtk, ps + r * dtk
+            with np.errstate(over='ignore', invalid='ignore'):  # diverged runs: outside the band
+                c, sn = np.cos(ps), np.sin(ps)
+                px, py = px + (u * c - v * sn) * dtk, py + (u * sn + v * c) * dtk
+                ps = ps + r * dtk
             x[..., :3] = S
             x[..., 3] = st[idx, 3]
             S = draw(x.reshape(J * B, 4)).reshape(J, B, 3)

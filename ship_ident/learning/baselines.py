@@ -503,6 +503,9 @@ class _LeastSquares(Method):
         y = np.asarray(s_next, dtype=float).reshape(-1)[:N_OUT]
         if not (np.all(np.isfinite(s)) and np.all(np.isfinite(y))):
             raise MethodError('transition contains NaN or infinite values')
+        # learning on after an offline fit: the bootstrap covariance was of the fitted
+        # coefficients; the independent-residual one takes over
+        self.boot_cov = self.boot_lengths = None
         if not self.scaler.fitted:
             self._pending.append((s, y))
             if len(self._pending) < self.warmup:

@@ -222,6 +222,10 @@ class RLS(Method):
 
     def observe(self, s: np.ndarray, s_next: np.ndarray) -> None:
         s, s_next = self._check_pair(s, s_next)
+        if self.boot_cov is not None:
+            # learning on (online) after an offline fit: the bootstrap covariance describes the
+            # fitted coefficients, not the ones RLS now moves; its own P takes over
+            self.boot_cov = self.boot_lengths = None
         if self.scaler.scale is None:
             self._buffer.append((s, s_next))
             if len(self._buffer) < self.min_samples:

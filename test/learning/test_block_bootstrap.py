@@ -161,6 +161,9 @@ def test_least_squares_use_and_save_the_bootstrap_covariance(name, tmp_path):
     # a model saved before: no tensor, the independent-residual covariance
     old = {k: v for k, v in tensors.items() if k != 'boot_cov'}
     assert cls.from_state(cfg, old).boot_cov is None
+    # learning on online: the covariance of the fitted coefficients no longer applies
+    back.observe(S[0], S_next[0])
+    assert back.boot_cov is None and back.has_uncertainty
 
 
 def test_rls_bootstrap_covariance_survives_a_rescale():
