@@ -83,7 +83,7 @@ def register(sub):
         type=int,
         default=None,
         metavar='K',
-        help='train K members (bootstrap resamples, own seeds) for the '
+        help='train K members (moving-block bootstrap resamples, own seeds) for the '
         'predictive uncertainty; default 5 for per-ddpg, ddpg, per-ddpg-faithful, mlp, lstm '
         'and 0 (the method alone, its analytic covariance) for the others; every member '
         'gets --budget-s (T-time K times one model\'s) unless --split-budget',

@@ -417,10 +417,9 @@ class _LeastSquares(Method):
             y = y + x[:, :N_OUT]
         sc = self.scaler.scale[:N_OUT]
         if self.boot_cov is not None:
-            var = np.einsum('ij,djk,ik->id', Phi, self.boot_cov, Phi)
-            cov = np.broadcast_to(sig, (Phi.shape[0], N_OUT, N_OUT)).copy()
-            cov[:, np.arange(N_OUT), np.arange(N_OUT)] += np.maximum(var, 0.0)
-            cov *= np.outer(sc, sc)[None]
+            from ship_ident.learning.block_bootstrap import predictive_covariance
+
+            cov = predictive_covariance(sig, Phi, self.boot_cov, sc)
         else:
             lev = np.einsum('ij,jk,ik->i', Phi, Pinv, Phi)
             cov = (1.0 + lev)[:, None, None] * (sig * np.outer(sc, sc))[None]
@@ -587,22 +586,14 @@ class _LeastSquares(Method):
             expected['boot_cov'] = (N_OUT, p, p)
         _check_tensors(tensors, expected)
         if 'boot_cov' in tensors:
-            from ship_ident.learning.block_bootstrap import BlockBootstrapError, check_covariance
+            from ship_ident.learning.block_bootstrap import BlockBootstrapError, load_state
 
-            lengths = config.get('boot_block_lengths')
             try:
-                m.boot_cov = check_covariance(tensors['boot_cov'], p).copy()
+                m.boot_cov, m.boot_lengths = load_state(
+                    tensors['boot_cov'], config.get('boot_block_lengths'), p
+                )
             except BlockBootstrapError as exc:
                 raise MethodError(f'{cls.name}: {exc}') from None
-            if (
-                not isinstance(lengths, list)
-                or len(lengths) != N_OUT
-                or not all(isinstance(v, int) and v >= 1 for v in lengths)
-            ):
-                raise MethodError(
-                    f'{cls.name}: boot_block_lengths must be 3 integers >= 1, got {lengths!r:.60}'
-                )
-            m.boot_lengths = list(lengths)
         m.A = np.array(tensors['A'], dtype=float)
         m.B = np.array(tensors['B'], dtype=float)
         # a model saved before the residual sums were kept loads without uncertainty

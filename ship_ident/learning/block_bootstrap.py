@@ -151,3 +151,37 @@ def check_covariance(cov, p: int, q: int = 3, what: str = 'boot_cov') -> np.ndar
     if np.any(np.diagonal(a, axis1=1, axis2=2) < 0):
         raise BlockBootstrapError(f'tensor {what} has a negative variance')
     return a
+
+
+def load_state(cov, lengths, p: int, q: int = 3):
+    """
+    Check a saved covariance and its block lengths; return ``(cov, lengths)``.
+
+    ``cov`` as :func:`check_covariance`; ``lengths`` a list of ``q`` integers >= 1.
+    """
+    a = check_covariance(cov, p, q)
+    if (
+        not isinstance(lengths, list)
+        or len(lengths) != q
+        or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in lengths)
+    ):
+        raise BlockBootstrapError(
+            f'boot_block_lengths must be {q} integers >= 1, got {lengths!r:.60}'
+        )
+    return a.copy(), list(lengths)
+
+
+def predictive_covariance(sigma: np.ndarray, Phi: np.ndarray, cov: np.ndarray, scale):
+    """
+    Return the predictive covariance ``Sigma + diag_d(phi' C_d phi)`` in SI units.
+
+    ``sigma`` (q, q) the residual covariance and ``cov`` (q, p, p) the parameter covariance, both
+    in the normalised units of the outputs, ``Phi`` (..., p) the features of the states, ``scale``
+    (q,) the outputs' scale. Returns (..., q, q).
+    """
+    sc = np.asarray(scale, dtype=float)
+    var = np.maximum(np.einsum('...i,dij,...j->...d', Phi, cov, Phi), 0.0)
+    out = np.broadcast_to(sigma, var.shape + (sc.size,)).copy()
+    idx = np.arange(sc.size)
+    out[..., idx, idx] += var
+    return out * np.outer(sc, sc)

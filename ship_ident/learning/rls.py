@@ -374,14 +374,14 @@ class RLS(Method):
         sc = self.scaler.scale
         phi = poly3_features(s / sc)
         mean = s[..., :N_OUT] + (phi @ self.theta) * sc[:N_OUT]
-        sig = self.noise_covariance() * np.outer(sc[:N_OUT], sc[:N_OUT])
         if self.boot_cov is not None:
             # the block bootstrap's parameter covariance instead of the independent-residual one
-            var = np.einsum('...i,dij,...j->...d', phi, self.boot_cov, phi) * sc[:N_OUT] ** 2
-            cov = np.broadcast_to(sig, var.shape + (N_OUT,)).copy()
-            idx = np.arange(N_OUT)
-            cov[..., idx, idx] += np.maximum(var, 0.0)
-            return mean, cov
+            from ship_ident.learning.block_bootstrap import predictive_covariance
+
+            return mean, predictive_covariance(
+                self.noise_covariance(), phi, self.boot_cov, sc[:N_OUT]
+            )
+        sig = self.noise_covariance() * np.outer(sc[:N_OUT], sc[:N_OUT])
         lev = np.einsum('...i,ij,...j->...', phi, self.P, phi)
         cov = (1.0 + np.asarray(lev))[..., None, None] * sig
         return mean, cov
@@ -459,21 +459,13 @@ class RLS(Method):
             obj.noise_S = None
             obj.noise_w = 0.0
         if 'boot_cov' in tensors:
-            from ship_ident.learning.block_bootstrap import BlockBootstrapError, check_covariance
+            from ship_ident.learning.block_bootstrap import BlockBootstrapError, load_state
 
-            lengths = config.get('boot_block_lengths')
             try:
-                obj.boot_cov = check_covariance(tensors['boot_cov'], N_FEATURES).copy()
+                obj.boot_cov, obj.boot_lengths = load_state(
+                    tensors['boot_cov'], config.get('boot_block_lengths'), N_FEATURES
+                )
             except BlockBootstrapError as exc:
                 raise MethodError(f'rls: {exc}') from None
-            if (
-                not isinstance(lengths, list)
-                or len(lengths) != N_OUT
-                or not all(isinstance(v, int) and v >= 1 for v in lengths)
-            ):
-                raise MethodError(
-                    f'rls: boot_block_lengths must be 3 integers >= 1, got {lengths!r:.60}'
-                )
-            obj.boot_lengths = list(lengths)
         obj.n_seen = int(config.get('n_seen', 0))
         return obj

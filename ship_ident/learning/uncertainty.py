@@ -7,17 +7,21 @@ cov)``; where the covariance comes from:
 ==========================  ===================================================================
 method                      covariance of the next [u, v, r]
 ==========================  ===================================================================
-``arx``, ``poly3``          least squares: ``Sigma (1 + phi' (Phi' Phi + M ridge I')^-1 phi)``,
-                            Sigma the residual covariance (baselines.py)
-``rls``                     ``Sigma (1 + phi' P phi)`` with RLS's own P and a forgetting-weighted
-                            Sigma of the normalised a-priori errors (rls.py)
+``arx``, ``poly3``          least squares: ``Sigma + diag_d(phi' C_d phi)``, Sigma the residual
+                            covariance, C_d the moving-block bootstrap covariance of output d's
+                            coefficients (block_bootstrap.py: the residuals of a manoeuvre are
+                            serially dependent); ``Sigma (1 + phi' (Phi' Phi + M ridge I')^-1
+                            phi)`` for a model learnt online or saved before (baselines.py)
+``rls``                     the same after an offline fit (C_d of the forgetting-weighted fit);
+                            online ``Sigma (1 + phi' P phi)`` with RLS's own P and a
+                            forgetting-weighted Sigma of the normalised a-priori errors (rls.py)
 ``persistence``             the covariance of the training increments
 ``per-ddpg`` (``ddpg``,     :class:`Ensemble`: K members of the method (default 5), each trained on
-``per-ddpg-faithful``),     a bootstrap resample of the transitions (Efron & Tibshirani 1993) with
-``mlp``, ``lstm``           its own seed and the full budget; the epistemic part is the members'
-                            spread (Lakshminarayanan
-                            et al. 2017, "deep ensembles"), the noise part the members' mean
-                            residual covariance on their training data
+``per-ddpg-faithful``),     a moving-block bootstrap resample of the transitions (Künsch 1989)
+``mlp``, ``lstm``           with its own seed and the full budget; the epistemic part is the
+                            members' spread (Lakshminarayanan et al. 2017, "deep ensembles"), the
+                            noise part the members' mean residual covariance on their training
+                            data
 ==========================  ===================================================================
 
 Recalibration (:func:`calibrate`): on held-out transitions (by default the last 20 % of every

@@ -175,3 +175,22 @@ def test_rls_bootstrap_covariance_survives_a_rescale():
     m._rescale_to(m.scaler.scale * np.array([2.0, 3.0, 1.5, 4.0]))
     _, after = m.predict_dist(x)
     np.testing.assert_allclose(after, before, rtol=1e-6, atol=1e-18)
+
+
+def test_ensemble_members_learn_from_block_resamples(tmp_path):
+    from ship_ident import model_io
+    from ship_ident.learning.uncertainty import Ensemble, pilot_block_length
+
+    S, S_next = _persistent_error_data(n=1500)
+    assert pilot_block_length(S, S_next) > 5  # the pilot's error persists: long blocks
+    rng = np.random.default_rng(6)
+    W = rng.uniform(-1.0, 1.0, (1500, 4))
+    W_next = np.column_stack([0.9 * W[:, :3] + 0.01 * rng.standard_normal((1500, 3)), W[:, 3]])
+    assert pilot_block_length(W, W_next) <= 3  # white residuals: the ordinary bootstrap
+    assert pilot_block_length(S[:5], S_next[:5]) == 1  # too few for a pilot
+    e = Ensemble('mlp', k=2, max_steps=20, width=8, seed=2)
+    log = e.fit(S, S_next)
+    assert log['ensemble']['block_length'] == e.block_length > 5
+    model_io.save_model(tmp_path / 'ens', e, {'dt': 0.1})
+    back, _ = model_io.load_model(tmp_path / 'ens')
+    assert back.block_length == e.block_length
