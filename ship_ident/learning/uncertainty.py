@@ -223,6 +223,7 @@ class Ensemble(Method):
         seed: int = 0,
         bootstrap: bool = True,
         split_budget: bool = False,
+        center: bool = True,
         **hyperparameters,
     ):
         super().__init__(seed=seed)
@@ -237,6 +238,8 @@ class Ensemble(Method):
         self.k = k
         self.bootstrap = bool(bootstrap)
         self.split_budget = bool(split_budget)
+        self.use_center = bool(center)
+        self.center: Optional[Method] = None  # fitted on all transitions: the point prediction
         self.hyperparameters = dict(hyperparameters)
         self.members: List[Method] = [
             make_method(self.base, seed=self.member_seed(i), **hyperparameters) for i in range(k)
@@ -245,6 +248,7 @@ class Ensemble(Method):
         self.noise_cov: Optional[np.ndarray] = None  # SI (3, 3)
         self.block_length: Optional[int] = None  # of the members' resamples (fit)
         self._stack: Optional[_Stack] = None
+        self._stack_c: Optional[_Stack] = None  # the members and the center (last)
         self._stack_built = False
 
     def member_seed(self, i: int) -> int:
@@ -258,10 +262,14 @@ class Ensemble(Method):
     # -- learning --------------------------------------------------------------------------------
     @property
     def ready(self) -> bool:
-        return all(m.ready for m in self.members) and self.scaler.fitted
+        return (
+            all(m.ready for m in self.members)
+            and (self.center is None or self.center.ready)
+            and self.scaler.fitted
+        )
 
     def _invalidate(self):
-        self._stack = None
+        self._stack = self._stack_c = None
         self._stack_built = False
 
     def fit(self, S, S_next, budget_s=None, callback=None):
@@ -321,8 +329,33 @@ class Ensemble(Method):
             e = self._member_predict(m, S, S_next)[idx] - S_next[idx, :N_OUT]
             second += e.T @ e / max(1, e.shape[0])
         self.noise_cov = second / self.k
+        self.center, center_log = None, None
+        if resample and self.use_center:
+            # the point prediction comes from a model of all the transitions, the spread from the
+            # resampled members (as the bootstrap estimates the variance of the full-data fit)
+            self.center = make_method(
+                self.base, seed=self.member_seed(self.k), **self.hyperparameters
+            )
+            if hasattr(self.center, '_torch_nets'):
+                self.center._torch_nets()
+
+            def center_callback(info):
+                return callback(dict(info, member='center'))
+
+            center_log = self.center.fit(
+                S,
+                S_next,
+                budget_s=per_budget,
+                callback=None if callback is None else center_callback,
+            )
+            if not self.center.ready:
+                raise MethodError(
+                    f'{self.name}: the ensemble\'s center did not learn within its budget of '
+                    f'{per_budget} s'
+                )
         self._invalidate()
         return {
+            'center': center_log,
             'ensemble': {
                 'k': self.k,
                 'bootstrap': self.bootstrap,
@@ -346,37 +379,59 @@ class Ensemble(Method):
         return np.asarray(m.predict(W), dtype=float)
 
     def observe(self, s, s_next):
-        for m in self.members:
+        for m in self._models():
             m.observe(s, s_next)
         if not self.scaler.fitted and self.members[0].scaler.fitted:
             self.scaler = MaxAbsScaler(self.members[0].scaler.scale)
 
     def update(self, n_steps=1):
-        stats = [m.update(n_steps) for m in self.members]
+        stats = [m.update(n_steps) for m in self._models()]
         self._invalidate()
         return stats[0] if stats else {}
 
+    def _models(self) -> List[Method]:
+        """The members, then the center when there is one."""
+        return self.members + ([self.center] if self.center is not None else [])
+
     # -- prediction ------------------------------------------------------------------------------
-    def _all(self, s) -> Tuple[np.ndarray, bool]:
-        """(member predictions (K, N, 3), was_single)."""
+    def _build_stacks(self):
+        if not self._stack_built:
+            one = self.context_length == 1
+            self._stack = _stack_members(self.members) if one else None
+            self._stack_c = (
+                _stack_members(self._models()) if one and self.center is not None else None
+            )
+            self._stack_built = True
+
+    def _all(self, s, with_center: bool = False) -> Tuple[np.ndarray, bool]:
+        """
+        Return (member predictions (K, N, 3), was_single).
+
+        ``with_center``: (K + 1, N, 3), the center's last (when there is one).
+        """
         s = np.asarray(s, dtype=float)
         single = s.ndim == (1 if self.context_length == 1 else 2)
         x2 = s[None] if single else s
-        if not self._stack_built:
-            self._stack = _stack_members(self.members) if self.context_length == 1 else None
-            self._stack_built = True
-        if self._stack is not None:
+        self._build_stacks()
+        models = self._models() if with_center else self.members
+        st = self._stack_c if with_center and self.center is not None else self._stack
+        if st is not None:
             if x2.ndim != 2 or x2.shape[1] != 4:
                 raise MethodError(
                     f'{self.name}: predict takes a state (4,) or a batch (N, 4), got {s.shape}'
                 )
-            return self._stack(x2), single
+            return st(x2), single
         return (
-            np.stack(
-                [np.asarray(m.predict(x2), dtype=float).reshape(-1, N_OUT) for m in self.members]
-            ),
+            np.stack([np.asarray(m.predict(x2), dtype=float).reshape(-1, N_OUT) for m in models]),
             single,
         )
+
+    def _mean_and_members(self, s):
+        """(point prediction (N, 3), member predictions (K, N, 3), was_single)."""
+        Z, single = self._all(s, with_center=True)
+        if self.center is not None:
+            return Z[-1], Z[:-1], single
+        return Z.mean(axis=0), Z, single
 
     def own_member_predictions(self, X: np.ndarray) -> np.ndarray:
         """
@@ -385,8 +440,7 @@ class Ensemble(Method):
         Used for trajectory sampling.
         """
         X = np.asarray(X, dtype=float)
-        if not self._stack_built:
-            self._all(X[0, :1])
+        self._build_stacks()
         if self._stack is not None:
             return self._stack(X)
         return np.stack(
@@ -404,8 +458,11 @@ class Ensemble(Method):
     def predict(self, s):
         if not self.ready:
             raise MethodError(f'{self.name}: predict called before the ensemble was fitted')
-        Z, single = self._all(s)
-        mean = Z.mean(axis=0)
+        if self.center is not None:
+            self._build_stacks()
+            if self._stack_c is None:  # no stacked pass: the center alone
+                return self.center.predict(s)
+        mean, _, single = self._mean_and_members(s)
         return mean[0] if single else mean
 
     @property
@@ -419,17 +476,21 @@ class Ensemble(Method):
         One state takes a fast path (one stacked forward pass, the K × 3 spread, no batch
         bookkeeping: the single-state P-time of serving).
         """
-        st = self._stack
+        self._build_stacks()
+        st = self._stack if self.center is None else self._stack_c
         if st is not None and self.noise_cov is not None:
             x = np.asarray(s, dtype=float)
             if x.shape == (4,):
-                z = st(x.reshape(1, 4)).reshape(self.k, N_OUT)
-                mean = z.sum(axis=0)
+                z = st(x.reshape(1, 4)).reshape(-1, N_OUT)
+                zm = z[: self.k]
+                mean = zm.sum(axis=0)
                 mean *= 1.0 / self.k
                 cov = self.noise_cov.copy()
                 if self.k > 1:
-                    D = z - mean
+                    D = zm - mean
                     cov += (D.T @ D) * (1.0 / (self.k - 1))
+                if self.center is not None:
+                    mean = z[self.k].copy()
                 vs = self.var_scale
                 if vs is not None:
                     if self._vs_cache is None or self._vs_cache[0] is not vs:
@@ -444,11 +505,10 @@ class Ensemble(Method):
     def _predict_dist(self, s):
         if not self.has_uncertainty:
             raise MethodError(f'{self.name}: the ensemble is not fitted')
-        Z, single = self._all(s)
-        mean = Z.mean(axis=0)  # (N, 3)
+        mean, Z, single = self._mean_and_members(s)  # (N, 3), (K, N, 3)
         cov = np.broadcast_to(self.noise_cov, mean.shape[:1] + (N_OUT, N_OUT)).copy()
         if self.k > 1:
-            D = Z - mean  # (K, N, 3)
+            D = Z - Z.mean(axis=0)  # the members' spread about their own mean
             cov += np.matmul(D.transpose(1, 2, 0), D.transpose(1, 0, 2)) / (self.k - 1)
         return (mean[0], cov[0]) if single else (mean, cov)
 
@@ -461,6 +521,10 @@ class Ensemble(Method):
             c, t = m.get_state()
             configs.append(c)
             tensors.update({f'member{i}.{k}': np.asarray(v) for k, v in t.items()})
+        center_cfg = None
+        if self.center is not None:
+            center_cfg, t = self.center.get_state()
+            tensors.update({f'center.{k}': np.asarray(v) for k, v in t.items()})
         config = {
             'ensemble': {
                 'format_version': ENSEMBLE_FORMAT,
@@ -475,6 +539,8 @@ class Ensemble(Method):
             'scaler': self.scaler.to_dict(),
             'members': configs,
         }
+        if center_cfg is not None:
+            config['center'] = center_cfg
         return config, tensors
 
     @classmethod
@@ -509,9 +575,11 @@ class Ensemble(Method):
         obj.block_length = bl if isinstance(bl, int) and bl >= 1 else None
         obj.split_budget = bool(e.get('split_budget', False))
         obj.hyperparameters = dict(e.get('hyperparameters') or {})
-        known = {'noise_cov'} | {
-            n for n in tensors if n.split('.', 1)[0] in {f'member{i}' for i in range(k)}
-        }
+        center_cfg = config.get('center')
+        if center_cfg is not None and not isinstance(center_cfg, dict):
+            raise MethodError('ensemble: the center\'s configuration is not a JSON object')
+        prefixes = {f'member{i}' for i in range(k)} | ({'center'} if center_cfg else set())
+        known = {'noise_cov'} | {n for n in tensors if n.split('.', 1)[0] in prefixes}
         extra = sorted(set(tensors) - known)
         if extra:
             raise MethodError(f'ensemble: unexpected tensor(s) {", ".join(extra[:5])}')
@@ -523,6 +591,12 @@ class Ensemble(Method):
                     c, {n[len(p):]: v for n, v in tensors.items() if n.startswith(p)}
                 )
             )
+        obj.center = None
+        obj.use_center = center_cfg is not None
+        if center_cfg is not None:
+            obj.center = member_cls.from_state(
+                center_cfg, {n[7:]: v for n, v in tensors.items() if n.startswith('center.')}
+            )
         nc = np.asarray(tensors.get('noise_cov', np.full((N_OUT, N_OUT), np.nan)), dtype=float)
         if nc.shape != (N_OUT, N_OUT) or not np.all(np.isfinite(nc)):
             raise MethodError('ensemble: tensor noise_cov must be a finite (3, 3) array')
@@ -532,7 +606,7 @@ class Ensemble(Method):
         except ScalerError as exc:
             raise MethodError(f'ensemble: {exc}') from None
         obj.context_length = int(getattr(obj.members[0], 'context_length', 1) or 1)
-        obj._stack, obj._stack_built = None, False
+        obj._stack, obj._stack_c, obj._stack_built = None, None, False
         return obj
 
 

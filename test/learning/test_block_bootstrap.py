@@ -194,3 +194,30 @@ def test_ensemble_members_learn_from_block_resamples(tmp_path):
     model_io.save_model(tmp_path / 'ens', e, {'dt': 0.1})
     back, _ = model_io.load_model(tmp_path / 'ens')
     assert back.block_length == e.block_length
+
+
+def test_ensemble_center_and_without_one(tmp_path):
+    from ship_ident.learning.uncertainty import Ensemble
+
+    S, S_next = _persistent_error_data(n=1200)
+    e = Ensemble('mlp', k=2, max_steps=20, width=8, seed=3)
+    log = e.fit(S, S_next)
+    assert e.center is not None and log['center'] is not None
+    cfg, tensors = e.get_state()
+    assert any(k.startswith('center.') for k in tensors) and cfg['center']
+    back = Ensemble.from_state(cfg, tensors)
+    np.testing.assert_allclose(back.predict(S[:20]), e.center.predict(S[:20]), rtol=1e-9)
+    # a directory saved before the center: the members' mean
+    old_cfg = {k: v for k, v in cfg.items() if k != 'center'}
+    old = Ensemble.from_state(old_cfg, {k: v for k, v in tensors.items() if 'center.' not in k})
+    assert old.center is None
+    Z = np.stack([m.predict(S[:20]) for m in old.members])
+    np.testing.assert_allclose(old.predict(S[:20]), Z.mean(axis=0), rtol=1e-9)
+    with pytest.raises(MethodError, match='center'):
+        Ensemble.from_state(dict(cfg, center=[1, 2]), tensors)
+    with pytest.raises(MethodError, match='unexpected'):
+        Ensemble.from_state(old_cfg, tensors)  # center tensors without a center
+    # center=False: no extra model
+    f = Ensemble('mlp', k=2, max_steps=20, width=8, seed=3, center=False)
+    f.fit(S, S_next)
+    assert f.center is None

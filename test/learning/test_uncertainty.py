@@ -112,9 +112,13 @@ def test_ensemble_mean_spread_and_noise(mlp_ensemble):
     loop = np.stack([m.predict(S) for m in e.members])
     np.testing.assert_allclose(Z, loop, rtol=1e-9, atol=1e-12)  # the stacked forward pass
     mean, cov = e.predict_dist(S)
-    np.testing.assert_allclose(mean, loop.mean(axis=0), rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(e.predict(S), mean)
-    spread = np.einsum('kni,knj->nij', Z - mean, Z - mean) / 2
+    # the point prediction is the center's (a model of all the transitions), the spread the
+    # resampled members' about their own mean
+    assert e.center is not None and e.center.seed not in [m.seed for m in e.members]
+    np.testing.assert_allclose(mean, e.center.predict(S), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(e.predict(S), mean, rtol=1e-12, atol=1e-15)
+    zbar = loop.mean(axis=0)
+    spread = np.einsum('kni,knj->nij', Z - zbar, Z - zbar) / 2
     np.testing.assert_allclose(cov, spread + e.noise_cov, rtol=1e-9, atol=1e-15)
     m1, c1 = e.predict_dist(S[0])  # the single-state fast path
     np.testing.assert_allclose(m1, mean[0], rtol=1e-12)
