@@ -390,7 +390,7 @@ class Ensemble(Method):
         return stats[0] if stats else {}
 
     def _models(self) -> List[Method]:
-        """The members, then the center when there is one."""
+        """Return the members, then the center when there is one."""
         return self.members + ([self.center] if self.center is not None else [])
 
     # -- prediction ------------------------------------------------------------------------------
