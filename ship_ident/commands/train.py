@@ -84,9 +84,10 @@ def register(sub):
         default=None,
         metavar='K',
         help='train K members (moving-block bootstrap resamples, own seeds) for the '
-        'predictive uncertainty; default 5 for per-ddpg, ddpg, per-ddpg-faithful, mlp, lstm '
-        'and 0 (the method alone, its analytic covariance) for the others; every member '
-        'gets --budget-s (T-time K times one model\'s) unless --split-budget',
+        'predictive uncertainty, and one model of all the data for the point prediction; '
+        'default 5 for per-ddpg, ddpg, per-ddpg-faithful, mlp, lstm '
+        'and 0 (the method alone, its analytic covariance) for the others; every model '
+        'gets --budget-s (T-time K + 1 times one model\'s) unless --split-budget',
     )
     p.add_argument(
         '--split-budget',

@@ -202,18 +202,22 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
 
 class Ensemble(Method):
     """
-    K members of one method; mean = the members' mean, covariance = spread + noise.
+    K members of one method; mean = the center's, covariance = the members' spread + noise.
 
     ``bootstrap``: each member learns from a moving-block resample of the transitions (Künsch
     1989: whole blocks of consecutive transitions drawn with replacement, so that a member misses
     whole stretches of the manoeuvre, not single samples its neighbours stand in for), the block
     length chosen by :func:`pilot_block_length`; sequence models (``context_length`` > 1) need
-    whole histories and differ by seed only. ``budget_s`` is each member's (T-time K times that
-    of one model; measured: the mean of members trained on budget_s / K each predicts much worse
-    than one model trained on budget_s, docs/uncertainty.md); ``split_budget=True`` splits it
-    evenly instead. Without a budget every
-    member uses the method's own default budget (divided by K when split), or its own stopping rule
-    (``max_steps``) when it has none.
+    whole histories and differ by seed only. ``center`` (with resampled members): one more model
+    of the method, fitted on all the transitions, gives the point prediction (``predict`` and the
+    mean of ``predict_dist``): as the bootstrap estimates the variance of the full-data fit, and
+    because block-resampled members each miss whole stretches, their mean predicts worse
+    (measured, docs/uncertainty.md); without a center the mean is the members'. ``budget_s`` is
+    each model's (T-time K (+ 1) times that of one model; measured: the mean of members trained on
+    budget_s / K each predicts much worse than one model trained on budget_s,
+    docs/uncertainty.md); ``split_budget=True`` splits it evenly instead. Without a budget every
+    member uses the method's own default budget (divided by K when split), or its own stopping
+    rule (``max_steps``) when it has none.
     """
 
     def __init__(
