@@ -301,7 +301,9 @@ class Ensemble(Method):
         M = S.shape[0]
         rng = np.random.default_rng(self.seed)
         per_budget = None
-        share = self.k if self.split_budget else 1
+        resample = self.bootstrap and self.k > 1 and self.context_length == 1
+        with_center = resample and self.use_center
+        share = self.k + int(with_center) if self.split_budget else 1
         if budget_s is not None:
             per_budget = float(budget_s) / share
         else:
@@ -310,7 +312,6 @@ class Ensemble(Method):
                 per_budget = float(own) / share
         logs, second = [], np.zeros((N_OUT, N_OUT))
         t0 = time.perf_counter()
-        resample = self.bootstrap and self.k > 1 and self.context_length == 1
         self.block_length = pilot_block_length(S, S_next) if resample else None
         for i, m in enumerate(self.members):
             if resample:
@@ -334,7 +335,7 @@ class Ensemble(Method):
             second += e.T @ e / max(1, e.shape[0])
         self.noise_cov = second / self.k
         self.center, center_log = None, None
-        if resample and self.use_center:
+        if with_center:
             # the point prediction comes from a model of all the transitions, the spread from the
             # resampled members (as the bootstrap estimates the variance of the full-data fit)
             self.center = make_method(
