@@ -298,7 +298,15 @@ class _LeastSquares(Method):
     # ``select_steps`` rolled out), the increment shrunk toward persistence by the held-out factor,
     # then the chosen ridge is refitted on all the data; predictions are bounded to ``bound`` times
     # the training MaxAbs range (a polynomial outside its data explodes; no state ever gets there).
-    ROBUST = {'holdout_fraction': 0.15, 'select_steps': 50, 'shrink': True, 'bound': 2.0}
+    # ``bootstrap``: fit the block-bootstrap parameter covariance after ``fit`` (False: the
+    # independent-residual one; a pilot fit that only needs residuals)
+    ROBUST = {
+        'holdout_fraction': 0.15,
+        'select_steps': 50,
+        'shrink': True,
+        'bound': 2.0,
+        'bootstrap': True,
+    }
     RIDGES = (1e-9, 1e-7, 1e-5, 1e-3, 1e-2, 1e-1)
 
     def __init__(self, seed: int = 0, **hyperparameters):
@@ -310,6 +318,7 @@ class _LeastSquares(Method):
         self.select_steps = _hp(hp, 'select_steps', 0, int)
         self.use_shrink = bool(hp['shrink'])
         self.bound = _hp(hp, 'bound', 0.0, float)
+        self.use_bootstrap = bool(hp['bootstrap'])
         if (
             not (0.0 <= self.holdout_fraction < 0.9)
             or self.select_steps < 0
@@ -430,7 +439,7 @@ class _LeastSquares(Method):
         from ship_ident.learning.block_bootstrap import BlockBootstrapError, parameter_covariance
 
         self.boot_cov = self.boot_lengths = None
-        if self.C is None or self.theta is None:
+        if self.C is None or self.theta is None or not self.use_bootstrap:
             return
         reg = np.full(self.n_features, self.ridge)
         reg[0] = 0.0

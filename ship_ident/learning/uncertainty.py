@@ -627,7 +627,7 @@ def pilot_block_length(S: np.ndarray, S_next: np.ndarray) -> int:
     from ship_ident.learning.block_bootstrap import BlockBootstrapError, block_length
 
     try:
-        pilot = make_method('poly3', shrink=False, holdout_fraction=0.0)
+        pilot = make_method('poly3', shrink=False, holdout_fraction=0.0, bootstrap=False)
         pilot.fit(S, S_next)
         e = np.asarray(pilot.predict(S), dtype=float) - S_next[:, :N_OUT]
         return max(int(round(block_length(e[:, d]))) for d in range(N_OUT))
