@@ -65,6 +65,9 @@ DEFAULTS = {
     # headroom): a cubic model outside its data explodes in a rollout; no observed state gets
     # there.
     'bound': 1.0,
+    # an offline fit also fits the moving-block bootstrap covariance of the coefficients
+    # (learning/block_bootstrap.py) for the predictive uncertainty
+    'bootstrap': True,
 }
 
 
@@ -120,6 +123,7 @@ class RLS(Method):
         headroom: float = DEFAULTS['headroom'],
         min_samples: int = DEFAULTS['min_samples'],
         bound: float = DEFAULTS['bound'],
+        bootstrap: bool = DEFAULTS['bootstrap'],
         **unknown,
     ):
         super().__init__(seed=seed)
@@ -135,6 +139,7 @@ class RLS(Method):
             self.headroom = float(headroom)
             self.min_samples = int(min_samples)
             self.bound = float(bound)
+            self.bootstrap = bool(bootstrap)
         except (TypeError, ValueError) as exc:
             raise MethodError(f'rls: bad hyperparameter value: {exc}') from None
         if not 0.9 <= self.forgetting <= 1.0:
@@ -171,6 +176,7 @@ class RLS(Method):
             'headroom': self.headroom,
             'min_samples': self.min_samples,
             'bound': self.bound,
+            'bootstrap': self.bootstrap,
         }
 
     # -- scaling ------------------------------------------------------------------------------
@@ -312,7 +318,7 @@ class RLS(Method):
         from ship_ident.learning.block_bootstrap import BlockBootstrapError, parameter_covariance
 
         self.boot_cov = self.boot_lengths = None
-        if not self.scaler.fitted or self.noise_S is None:
+        if not self.scaler.fitted or self.noise_S is None or not self.bootstrap:
             return
         sc = self.scaler.scale
         n = S.shape[0]
