@@ -75,6 +75,22 @@ def good_rls_model(tmp: Path):
     return model, csv
 
 
+def good_ensemble_model(tmp: Path, csv: Path):
+    """A small mlp ensemble (2 block-resampled members and the center) of the same data."""
+    from ship_ident.data import read_csv, transitions
+    from ship_ident.learning.uncertainty import Ensemble
+    from ship_ident.model_io import save_model
+
+    model = tmp / 'good_ensemble'
+    if not model.exists():
+        S, S_next = transitions([read_csv(str(csv))])
+        e = Ensemble('mlp', k=2, seed=0, max_steps=30, width=8)
+        e.fit(S, S_next)
+        assert e.center is not None
+        save_model(model, e, {'dt': 0.1, 'ship': 'mariner'})
+    return model
+
+
 def _variant(
     good: Path,
     dst: Path,
@@ -198,6 +214,26 @@ def bad_model_dirs(tmp: Path):
         'bad_boot_block_lengths',
         [('boot_block_lengths',)],
         edit_meta=lambda m: m['config'].update(boot_block_lengths=[0, 1, 'x']),
+    )
+    # an ensemble's center (the point prediction): its configuration, its tensors
+    ens = good_ensemble_model(tmp, csv)
+    cases['bad_ensemble_center'] = (
+        _variant(
+            ens,
+            d / 'bad_ensemble_center',
+            edit_meta=lambda m: m['config'].update(center=[1, 2]),
+        ),
+        [('center',)],
+        {'identifier': False},
+    )
+    cases['ensemble_center_without_config'] = (
+        _variant(
+            ens,
+            d / 'ensemble_center_without_config',
+            edit_meta=lambda m: m['config'].pop('center'),
+        ),
+        [('unexpected', 'center')],
+        {'identifier': False},
     )
     add(
         'config_garbage',
