@@ -76,7 +76,7 @@ def good_rls_model(tmp: Path):
 
 
 def good_ensemble_model(tmp: Path, csv: Path):
-    """A small mlp ensemble (2 block-resampled members and the center) of the same data."""
+    """Train and save a small mlp ensemble (2 block-resampled members, the center) of the data."""
     from ship_ident.data import read_csv, transitions
     from ship_ident.learning.uncertainty import Ensemble
     from ship_ident.model_io import save_model
