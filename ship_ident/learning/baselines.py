@@ -594,15 +594,9 @@ class _LeastSquares(Method):
         if 'boot_cov' in tensors:
             expected['boot_cov'] = (N_OUT, p, p)
         _check_tensors(tensors, expected)
-        if 'boot_cov' in tensors:
-            from ship_ident.learning.block_bootstrap import BlockBootstrapError, load_state
+        from ship_ident.learning.block_bootstrap import load_state
 
-            try:
-                m.boot_cov, m.boot_lengths = load_state(
-                    tensors['boot_cov'], config.get('boot_block_lengths'), p
-                )
-            except BlockBootstrapError as exc:
-                raise MethodError(f'{cls.name}: {exc}') from None
+        m.boot_cov, m.boot_lengths = load_state(cls.name, config, tensors, p)
         m.A = np.array(tensors['A'], dtype=float)
         m.B = np.array(tensors['B'], dtype=float)
         # a model saved before the residual sums were kept loads without uncertainty

@@ -153,20 +153,30 @@ def check_covariance(cov, p: int, q: int = 3, what: str = 'boot_cov') -> np.ndar
     return a
 
 
-def load_state(cov, lengths, p: int, q: int = 3):
+def load_state(name: str, config: dict, tensors: dict, p: int, q: int = 3):
     """
-    Check a saved covariance and its block lengths; return ``(cov, lengths)``.
+    Return a saved model's ``(boot_cov, boot_block_lengths)``, ``(None, None)`` without them.
 
-    ``cov`` as :func:`check_covariance`; ``lengths`` a list of ``q`` integers >= 1.
+    The tensor ``boot_cov`` is checked by :func:`check_covariance`, and the configuration's
+    ``boot_block_lengths`` must be ``q`` integers >= 1; anything else raises MethodError naming
+    the method ``name``.
     """
-    a = check_covariance(cov, p, q)
+    from ship_ident.learning.base import MethodError
+
+    if 'boot_cov' not in tensors:
+        return None, None  # saved before the bootstrap, or fitted online
+    lengths = config.get('boot_block_lengths')
+    try:
+        a = check_covariance(tensors['boot_cov'], p, q)
+    except BlockBootstrapError as exc:
+        raise MethodError(f'{name}: {exc}') from None
     if (
         not isinstance(lengths, list)
         or len(lengths) != q
         or not all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in lengths)
     ):
-        raise BlockBootstrapError(
-            f'boot_block_lengths must be {q} integers >= 1, got {lengths!r:.60}'
+        raise MethodError(
+            f'{name}: boot_block_lengths must be {q} integers >= 1, got {lengths!r:.60}'
         )
     return a.copy(), list(lengths)
 

@@ -464,14 +464,8 @@ class RLS(Method):
         else:  # saved before the noise covariance was kept: no uncertainty
             obj.noise_S = None
             obj.noise_w = 0.0
-        if 'boot_cov' in tensors:
-            from ship_ident.learning.block_bootstrap import BlockBootstrapError, load_state
+        from ship_ident.learning.block_bootstrap import load_state
 
-            try:
-                obj.boot_cov, obj.boot_lengths = load_state(
-                    tensors['boot_cov'], config.get('boot_block_lengths'), N_FEATURES
-                )
-            except BlockBootstrapError as exc:
-                raise MethodError(f'rls: {exc}') from None
+        obj.boot_cov, obj.boot_lengths = load_state('rls', config, tensors, N_FEATURES)
         obj.n_seen = int(config.get('n_seen', 0))
         return obj
