@@ -607,7 +607,7 @@ class IdentifierNode(Node):
                 f'{d["states"]} states, {d["published"]} predictions '
                 f'({d["published_method"] or "-"})'
             ]
-            for name in (c.agent_label, 'rls'):
+            for name in (c.agent_label, 'rls', 'stack'):  # the stack only when it is kept
                 m = d['window'].get(name)
                 if m:
                     parts.append(f'{name} skill {m["skill"]:.3f}')
