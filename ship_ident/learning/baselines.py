@@ -434,8 +434,8 @@ class _LeastSquares(Method):
             cov = (1.0 + lev)[:, None, None] * (sig * np.outer(sc, sc))[None]
         return (y[0], cov[0]) if single else (y, cov)
 
-    def _fit_boot(self, S, Y):
-        """Fit :attr:`boot_cov` on the transitions (in time order) the model was fitted on."""
+    def _fit_boot(self, Phi, Tn):
+        """Fit :attr:`boot_cov` on the features and targets (in time order) it was fitted on."""
         from ship_ident.learning.block_bootstrap import BlockBootstrapError, parameter_covariance
 
         self.boot_cov = self.boot_lengths = None
@@ -444,13 +444,7 @@ class _LeastSquares(Method):
         reg = np.full(self.n_features, self.ridge)
         reg[0] = 0.0
         try:
-            cov, lengths = parameter_covariance(
-                self.features(self.scaler.transform(S)),
-                self._targets(S, Y),
-                self.theta,
-                reg,
-                seed=self.seed,
-            )
+            cov, lengths = parameter_covariance(Phi, Tn, self.theta, reg, seed=self.seed)
         except BlockBootstrapError:
             return  # too few transitions: the independent-residual covariance
         self.boot_cov, self.boot_lengths = cov, [int(v) for v in lengths]
@@ -481,9 +475,9 @@ class _LeastSquares(Method):
                 self.shrink = holdout.shrink_factors(S[held], Y[held], self.predict(S[held]))
         self._restart(S, Y)
         self._solve()
-        self._fit_boot(S, Y)
-        Tn = self._targets(S, Y)
-        resid = self.features(self.scaler.transform(S)) @ self.theta - Tn
+        Phi, Tn = self.features(self.scaler.transform(S)), self._targets(S, Y)
+        self._fit_boot(Phi, Tn)
+        resid = Phi @ self.theta - Tn
         log = {
             'n_transitions': int(S.shape[0]),
             'train_rmse_target': [float(v) for v in np.sqrt(np.mean(resid**2, axis=0))],

@@ -125,10 +125,10 @@ def parameter_covariance(
         ths = np.empty((n_boot, p, cols.size))
         for b in range(n_boot):
             idx = moving_block_indices(n, L, rng)
-            wb = w[idx]
-            Pw = Phi[idx] * wb[:, None]
+            Pb, wb = Phi[idx], w[idx]
+            Pw = Pb * wb[:, None]
             sw = float(wb.sum())
-            A = Pw.T @ Phi[idx] / sw + reg
+            A = Pw.T @ Pb / sw + reg
             B = Pw.T @ T[idx][:, cols] / sw
             try:
                 ths[b] = np.linalg.solve(A, B)

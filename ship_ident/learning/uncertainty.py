@@ -111,6 +111,18 @@ class _Stack:
         )
         self.base = base
 
+    def first(self, k: int) -> '_Stack':
+        """Return the stack of the first ``k`` members (views of the same arrays)."""
+        return _Stack(
+            [w[:k] for w in self.W],
+            [b[:k] for b in self.b],
+            self.act,
+            self.head,
+            None if self.mul is None else self.mul[:k],
+            self.residual,
+            None if self.base is None else self.base[:k],
+        )
+
     def __call__(self, x2: np.ndarray) -> np.ndarray:
         """
         Run every member on every row: x2 (N, 4) -> (K, N, 3).
@@ -318,19 +330,9 @@ class Ensemble(Method):
                 idx = np.sort(moving_block_indices(M, self.block_length, rng))  # time order
             else:
                 idx = np.arange(M)
-            if hasattr(m, '_torch_nets'):
-                m._torch_nets()  # import torch and build the networks outside the member's budget
-
-            def member_callback(info, i=i):
-                return callback(dict(info, member=i))
-
-            cb = None if callback is None else member_callback
-            logs.append(m.fit(S[idx], S_next[idx], budget_s=per_budget, callback=cb))
-            if not m.ready:
-                raise MethodError(
-                    f'{self.name}: ensemble member {i} did not learn within its budget of '
-                    f'{per_budget} s'
-                )
+            logs.append(
+                self._fit_model(m, S[idx], S_next[idx], per_budget, callback, i, f'member {i}')
+            )
             e = self._member_predict(m, S, S_next)[idx] - S_next[idx, :N_OUT]
             second += e.T @ e / max(1, e.shape[0])
         self.noise_cov = second / self.k
@@ -341,23 +343,9 @@ class Ensemble(Method):
             self.center = make_method(
                 self.base, seed=self.member_seed(self.k), **self.hyperparameters
             )
-            if hasattr(self.center, '_torch_nets'):
-                self.center._torch_nets()
-
-            def center_callback(info):
-                return callback(dict(info, member='center'))
-
-            center_log = self.center.fit(
-                S,
-                S_next,
-                budget_s=per_budget,
-                callback=None if callback is None else center_callback,
+            center_log = self._fit_model(
+                self.center, S, S_next, per_budget, callback, 'center', 'center'
             )
-            if not self.center.ready:
-                raise MethodError(
-                    f'{self.name}: the ensemble\'s center did not learn within its budget of '
-                    f'{per_budget} s'
-                )
         self._invalidate()
         return {
             'center': center_log,
@@ -371,6 +359,18 @@ class Ensemble(Method):
             },
             'members': logs,
         }
+
+    def _fit_model(self, m: Method, S, S_next, budget, callback, label, what: str) -> dict:
+        """Fit one member or the center (``label`` in the callback's ``member``); its log."""
+        if hasattr(m, '_torch_nets'):
+            m._torch_nets()  # import torch and build the networks outside the model's budget
+        cb = None if callback is None else (lambda info: callback(dict(info, member=label)))
+        log = m.fit(S, S_next, budget_s=budget, callback=cb)
+        if not m.ready:
+            raise MethodError(
+                f'{self.name}: ensemble {what} did not learn within its budget of {budget} s'
+            )
+        return log
 
     def _member_predict(self, m: Method, S: np.ndarray, S_next: np.ndarray) -> np.ndarray:
         """Return one member's one-step predictions of transitions (windows: sequence models)."""
@@ -401,11 +401,11 @@ class Ensemble(Method):
     # -- prediction ------------------------------------------------------------------------------
     def _build_stacks(self):
         if not self._stack_built:
-            one = self.context_length == 1
-            self._stack = _stack_members(self.members) if one else None
-            self._stack_c = (
-                _stack_members(self._models()) if one and self.center is not None else None
-            )
+            st = _stack_members(self._models()) if self.context_length == 1 else None
+            if st is not None and self.center is not None:
+                self._stack_c, self._stack = st, st.first(self.k)
+            else:
+                self._stack_c, self._stack = None, st
             self._stack_built = True
 
     def _all(self, s, with_center: bool = False) -> Tuple[np.ndarray, bool]:
@@ -464,9 +464,7 @@ class Ensemble(Method):
         if not self.ready:
             raise MethodError(f'{self.name}: predict called before the ensemble was fitted')
         if self.center is not None:
-            self._build_stacks()
-            if self._stack_c is None:  # no stacked pass: the center alone
-                return self.center.predict(s)
+            return self.center.predict(s)
         mean, _, single = self._mean_and_members(s)
         return mean[0] if single else mean
 

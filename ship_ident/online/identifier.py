@@ -178,9 +178,12 @@ class OnlineIdentifier:
         # better than "nothing changes" one step ahead, 'best' publishes that
         self.stacking = bool(c.stack and self.agent_label)
         self.stack_w: Optional[np.ndarray] = None  # (3, 2): the stack's weights (agent, rls)
+        # the predictors judged on the window (their shrink factors), persistence aside
+        self._learners = tuple(
+            n for n in (self.agent_label, 'rls', 'stack' if self.stacking else '') if n
+        )
         self.selector = BestSelector(
-            [n for n in (self.agent_label, 'rls', 'stack' if self.stacking else '', 'persistence')
-             if n],
+            list(self._learners) + ['persistence'],
             margin=c.best_margin,
             patience=c.best_patience,
         )
@@ -368,8 +371,8 @@ class OnlineIdentifier:
                 w = self.window.stack_weights(self.agent_label, 'rls')
                 if w is not None:
                     self.stack_w = w
-            for name in (self.agent_label, 'rls', 'stack' if self.stacking else ''):
-                lam = self.window.shrink(name) if name else None
+            for name in self._learners:
+                lam = self.window.shrink(name)
                 if lam is not None:
                     self.shrink[name] = lam
             if self.config.method == 'best':
