@@ -800,6 +800,8 @@ class Runner:
                 e = np.sqrt(np.mean(np.square(b['err'][5:]), axis=0))
                 pe = np.sqrt(np.mean(np.square(b['pers'][5:]), axis=0))
                 r['skill_settled'] = float(1.0 - np.mean(e / np.where(pe > 0, pe, np.nan)))
+                r['rmse_settled'] = e.tolist()
+                r['persistence_rmse_settled'] = pe.tolist()
             for key in ('lag_ms', 'behind'):
                 if b[key]:
                     r[key] = _spread(b[key])

@@ -318,11 +318,22 @@ def test_replay_buffer_holds_only_good_transitions(stream):
     assert diag_int(d, 'buffer_size') >= fill
 
 
+def _error_in_baseline_units(r, base):
+    # the phase's settled one-step RMSE per DOF over the baseline's persistence RMSE (one fixed
+    # yardstick for every phase: a phase where a DOF hardly changes, e.g. r on a steady stretch
+    # of the zigzag, has a persistence RMSE near zero and its own skill is then ill-conditioned)
+    e = np.asarray(r.get('rmse_settled', [np.inf] * 3), dtype=float)
+    pe = np.asarray(base['persistence_rmse_settled'], dtype=float)
+    return float(np.mean(e / pe))
+
+
 def test_predictions_for_good_data_stay_as_good(stream):
     res, _ = stream
     bp = res['by_phase']
-    base = bp[str(PHASE['baseline'])]['skill_settled']
-    assert base > 0.9, bp[str(PHASE['baseline'])]
+    b = bp[str(PHASE['baseline'])]
+    base = b['skill_settled']
+    assert base > 0.9, b
+    base_err = _error_in_baseline_units(b, b)
     for name in (
         'bad_values',
         'bad_unused_fields',
@@ -339,9 +350,13 @@ def test_predictions_for_good_data_stay_as_good(stream):
         'final_100hz',
     ):
         r = bp.get(str(PHASE[name]), {})
-        assert (
-            r.get('skill_settled', -1) >= base - 0.05
-        ), f'{name}: skill {r.get("skill_settled")} vs baseline {base:.4f}: {r}'
+        # as good: as much better than persistence as in the baseline phase, or (where the
+        # phase's own persistence is near zero) an error no larger on the baseline's yardstick
+        err = _error_in_baseline_units(r, b)
+        assert r.get('skill_settled', -1) >= base - 0.05 or err <= base_err + 0.05, (
+            f'{name}: skill {r.get("skill_settled")} vs baseline {base:.4f}, error in the '
+            f'baseline\'s persistence units {err:.4f} vs {base_err:.4f}: {r}'
+        )
 
 
 def test_learning_continues_after_faults(stream):
