@@ -15,7 +15,10 @@ How far a model's predictive distribution can be trusted: coverage, NLL, multi-s
   rudder; run j follows one ensemble member (J / K runs each; a trajectory keeps its member, as in
   the "TS-inf" sampling of Chua et al. 2018) and draws the noise part of the covariance at every
   step (for analytic methods the whole predictive covariance). Band: the 2.5 and 97.5 % percentiles
-  of the runs; ``coverage_95.{u,v,r,mean}`` the share of time steps inside it,
+  of the runs. An ensemble's noise draws of a run are an AR(1) series per DOF
+  (:func:`fit_noise_persistence`: the one-step error of a real model persists, so white draws make
+  a band too narrow); white for analytic methods and models without that record.
+  ``coverage_95.{u,v,r,mean}`` the share of time steps inside it,
   ``coverage_95.position`` the share inside the 95 % ellipse of the runs' positions (Mahalanobis
   distance² ≤ 5.991, chi² with 2 degrees of freedom);
 * ``horizons``: the same band coverage at each horizon of :func:`ship_ident.evaluation.evaluate`
@@ -124,7 +127,7 @@ class _Draws:
     ``J`` is rounded down to a multiple of K (at least K).
     """
 
-    def __init__(self, method, n_samples: int, rng, rollout_scale=None):
+    def __init__(self, method, n_samples: int, rng, rollout_scale=None, rollout_rho=None):
         self.method, self.rng = method, rng
         self.ens = method if isinstance(method, Ensemble) and method.k > 1 else None
         J = int(n_samples)
@@ -133,11 +136,34 @@ class _Draws:
         self.J = J
         c = getattr(method, 'rollout_scale', None) if rollout_scale is None else rollout_scale
         self.c = np.ones(3) if c is None else np.asarray(c, dtype=float)
+        rho = getattr(method, 'rollout_rho', None) if rollout_rho is None else rollout_rho
+        # the noise part of an ensemble's runs persists (AR(1)); an analytic method's draw is its
+        # whole predictive covariance, whose parameter part made persistent drives the least
+        # squares out of their data (fit_noise_persistence): white
+        if rho is None or self.ens is None:
+            rho = np.zeros(3)
+        self.rho = np.asarray(rho, dtype=float)
+        self.innov = np.sqrt(1.0 - self.rho**2)
+        self.eps = None  # each run's standard-normal noise of the last step
         self.noise_L = None
         if self.ens is not None:
             vs = getattr(method, 'var_scale', None)
             d = (np.sqrt(vs) if vs is not None else np.ones(3)) * self.c
             self.noise_L = _noise_chol(self.ens.noise_cov * np.outer(d, d))
+
+    def reset(self) -> None:
+        """Start new runs: the next step's noise does not follow the last one's."""
+        self.eps = None
+
+    def _noise(self, n: int) -> np.ndarray:
+        # AR(1) per DOF, unit variance: eps_k = rho eps_{k-1} + sqrt(1 - rho²) w_k (stationary
+        # from the first step, which draws the one-step distribution)
+        w = self.rng.standard_normal((n, 3))
+        if self.eps is None or self.eps.shape[0] != n:
+            self.eps = w
+        else:
+            self.eps = self.rho * self.eps + self.innov * w
+        return self.eps
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Sample the next [u, v, r] (N, 3) of inputs ``x`` (N, 4); N a multiple of J."""
@@ -147,9 +173,9 @@ class _Draws:
         with np.errstate(over='ignore', invalid='ignore'):
             if self.ens is not None:
                 mean = self.ens.own_member_predictions(x.reshape(self.ens.k, -1, 4)).reshape(n, 3)
-                return mean + self.rng.standard_normal((n, 3)) @ self.noise_L.T
+                return mean + self._noise(n) @ self.noise_L.T
             mean, cov = self.method.predict_dist(x)
-            z = np.einsum('jab,jb->ja', _noise_chol(cov), self.rng.standard_normal((n, 3)))
+            z = np.einsum('jab,jb->ja', _noise_chol(cov), self._noise(n))
             return mean + z * self.c
 
 
@@ -161,13 +187,15 @@ def sample_free_run(
     seed: int = 0,
     divergence_factor: float = 100.0,
     rollout_scale=None,
+    rollout_rho=None,
 ) -> dict:
     """
     Sample ``n_samples`` free runs (see the module docstring).
 
     Returns arrays (n_samples, steps) of ``u, v, r, psi, x, y`` and the index range. Memoryless
     methods only (``context_length`` 1). ``rollout_scale``: per-DOF std factors of the noise
-    draws instead of the method's own (see :class:`_Draws`).
+    draws instead of the method's own; ``rollout_rho``: their per-DOF AR(1) coefficients instead
+    of the method's own (see :class:`_Draws`).
     """
     if int(getattr(method, 'context_length', 1) or 1) != 1:
         raise ValueError('sampled free runs need a memoryless method (context_length 1)')
@@ -175,7 +203,7 @@ def sample_free_run(
     i0 = _start_index(n, from_fraction)
     st = traj.states()
     steps = n - i0
-    draw = _Draws(method, n_samples, np.random.default_rng(seed), rollout_scale)
+    draw = _Draws(method, n_samples, np.random.default_rng(seed), rollout_scale, rollout_rho)
     J = draw.J
     S = np.zeros((J, steps, 3))
     S[:, 0] = st[i0, :3]
@@ -246,6 +274,29 @@ def sampled_path(
     return {'mean': mu, 'cov': cov}
 
 
+def _position_m2(P: np.ndarray, truth: np.ndarray):
+    """
+    Return the squared Mahalanobis distance of ``truth`` (T, 2) from runs' positions ``P``.
+
+    ``P`` (J, T, 2): J sampled runs. Also returns the runs' covariances (T, 2, 2). Where the runs
+    left every finite range (a diverged run overflows) the distance is inf: outside the band,
+    never a singular matrix.
+    """
+    with np.errstate(over='ignore', invalid='ignore'):
+        mu = P.mean(axis=0)
+        D = P - mu
+        C = np.einsum('jta,jtb->tab', D, D) / max(1, P.shape[0] - 1)
+        tr = np.trace(C, axis1=-2, axis2=-1)
+        C = C + (1e-9 + 1e-12 * np.where(np.isfinite(tr), tr, 0.0))[:, None, None] * np.eye(2)
+        e = truth - mu
+        ok = np.all(np.isfinite(C), axis=(-2, -1)) & np.all(np.isfinite(e), axis=-1)
+        ok &= np.abs(np.linalg.det(np.where(ok[:, None, None], C, np.eye(2)))) > 0.0
+        Ci = np.linalg.inv(np.where(ok[:, None, None], C, np.eye(2)))
+        e = np.where(ok[:, None], e, 0.0)
+        m2 = np.einsum('ta,tab,tb->t', e, Ci, e)
+    return np.where(ok, m2, np.inf), C
+
+
 def band_coverage(runs: dict, traj: Trajectory) -> dict:
     """Share of time steps (after the first) where the measurement lies in the runs' 95 % band."""
     i0 = runs['start_index']
@@ -257,16 +308,16 @@ def band_coverage(runs: dict, traj: Trajectory) -> dict:
         cov.append(np.mean((y >= lo) & (y <= hi)))
         width.append(np.mean(hi - lo))
     P = np.stack([runs['x'][:, 1:], runs['y'][:, 1:]], axis=-1)  # (J, T, 2)
-    mu = P.mean(axis=0)
-    D = P - mu
-    C = np.einsum('jta,jtb->tab', D, D) / max(1, P.shape[0] - 1) + 1e-9 * np.eye(2)
-    e = np.stack([traj.x[i0 + 1:], traj.y[i0 + 1:]], axis=-1) - mu
-    m2 = np.einsum('ta,tab,tb->t', e, np.linalg.inv(C), e)
+    m2, C = _position_m2(P, np.stack([traj.x[i0 + 1:], traj.y[i0 + 1:]], axis=-1))
     return {
         'coverage': np.array(cov),
         'position_coverage': float(np.mean(m2 <= CHI2_2_95)),
         'band_width': np.array(width),
-        'position_2sigma_m_end': float(2.0 * math.sqrt(max(np.linalg.eigvalsh(C[-1])[-1], 0.0))),
+        'position_2sigma_m_end': (
+            float(2.0 * math.sqrt(max(np.linalg.eigvalsh(C[-1])[-1], 0.0)))
+            if np.all(np.isfinite(C[-1]))
+            else math.inf
+        ),
     }
 
 
@@ -356,6 +407,7 @@ def horizon_summary(
         ]
         st = tr.states()
         B = starts.size
+        draw.reset()
         # runs ordered (member, start, draw) so that member k predicts its own block
         S = np.repeat(st[starts, :3][None], J, axis=0).reshape(J, B, 3)  # (J, B, 3)
         x = np.empty((J, B, 4))
@@ -379,11 +431,7 @@ def horizon_summary(
                 lo, hi = np.percentile(S, [2.5, 97.5], axis=0)
                 inside = (truth >= lo) & (truth <= hi)  # (B, 3)
                 P = np.stack([px, py], axis=-1)  # (J, B, 2)
-                mu = P.mean(axis=0)
-                D = P - mu
-                C = np.einsum('jba,jbc->bac', D, D) / max(1, J - 1) + 1e-9 * np.eye(2)
-                e = np.stack([tr.x[starts + h], tr.y[starts + h]], axis=-1) - mu
-                m2 = np.einsum('ba,bac,bc->b', e, np.linalg.inv(C), e)
+                m2, _ = _position_m2(P, np.stack([tr.x[starts + h], tr.y[starts + h]], axis=-1))
                 hits[h].append(np.column_stack([inside, m2 <= CHI2_2_95]))
     out = {}
     for h, parts in hits.items():
@@ -394,6 +442,51 @@ def horizon_summary(
         c['position'] = _num(a[:, 3].mean())
         out[str(h)] = {'coverage_95': c, 'n_starts': int(a.shape[0])}
     return out or None
+
+
+def fit_noise_persistence(method, X: Sequence[np.ndarray], Y: Sequence[np.ndarray]) -> dict:
+    """
+    Fit the AR(1) coefficients of a sampled run's noise draws from held-out one-step errors.
+
+    A real model's one-step error is not white: where the model is wrong it stays wrong while the
+    ship is in that part of the state space (on the KVLCC2 model tests the error of r has a lag-1
+    autocorrelation of 0.99), and a run that draws white noise at every step spreads far less than
+    the real error grows. Per DOF, the draws are made an AR(1) series with the one-step variance
+    and the long-run variance (the spectral density at frequency zero, which sets how far summed
+    errors wander) of the held-out errors ``y − mean``: with the ratio ``R`` of the two (the
+    flat-top estimate of Politis & White 2004, :func:`long_run_variance_ratio`), ``ρ = (R − 1) /
+    (R + 1)``, cut to [0, 0.999] (an alternating error is drawn white: never a narrower band).
+    ``X``, ``Y``: model inputs and measured next [u, v, r] of each held-out trajectory, in time
+    order; a trajectory too short for the estimate (< 8 pairs) is left out. Returns the record
+    (``rollout_rho``, ``rollout_lrv_ratio``, ``rollout_rho_n``); ρ 0 without data.
+
+    Ensembles only (:class:`_Draws`): their runs follow one member each, so the parameter part of
+    the uncertainty already persists through a run and the draws are the residual noise alone. An
+    analytic method draws its whole predictive covariance at every step; made persistent, its
+    parameter part drives the runs out of the data, where the cubic least squares diverge
+    (KVLCC2 test, `rls`: 29-49 of 50 runs per file instead of 4-46, the 10 s band coverage 0.35
+    instead of 0.67).
+    """
+    from ship_ident.learning.block_bootstrap import long_run_variance_ratio
+
+    E = []
+    for x, y in zip(X, Y):
+        if len(x) >= 8:
+            mean = np.asarray(method.predict(x), dtype=float)
+            E.append(np.asarray(y, dtype=float)[:, :3] - mean)
+    ratio = np.ones(3)
+    if E:
+        w = np.array([e.shape[0] for e in E], dtype=float)
+        per_run = np.array([[long_run_variance_ratio(e[:, d]) for d in range(3)] for e in E])
+        ratio = np.average(per_run, axis=0, weights=w)
+    rho = np.clip((ratio - 1.0) / (ratio + 1.0), 0.0, 0.999)
+    return {
+        'rollout_rho': [float(v) for v in rho],
+        'rollout_lrv_ratio': [float(v) for v in ratio],
+        'rollout_rho_rule': 'AR(1) with the held-out one-step error\'s long-run variance '
+        '(flat-top, Politis & White 2004), rho = (R - 1) / (R + 1) in [0, 0.999]',
+        'rollout_rho_n': int(sum(e.shape[0] for e in E)),
+    }
 
 
 def fit_rollout_scale(
@@ -530,6 +623,7 @@ __all__ = [
     'sample_free_run',
     'band_coverage',
     'fit_rollout_scale',
+    'fit_noise_persistence',
     'free_run_summary',
     'gaussian_nll',
     'coverage',

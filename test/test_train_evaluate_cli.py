@@ -111,6 +111,8 @@ def test_train_evaluate_round_trip(tmp_path, csvs, capsys):
         meta['calibration']['refitted_on_all']
         and len(meta['uncertainty']['calibration']['scale']) == 3
     )
+    # an analytic method's sampled runs draw white noise (no persistence recorded)
+    assert 'rollout_rho' not in meta['uncertainty']['calibration'] and m.rollout_rho is None
     assert np.array_equal(rows[:, 10:13], m.predict(rows[:, 3:7]))  # full precision in the CSV
     assert np.array_equal(rows[:, 7:10], ta.states()[rows[:, 1].astype(int) + 1, :3])
 
@@ -152,6 +154,10 @@ def test_train_mlp_with_params_and_budget(tmp_path, csvs):
         and meta['fit_log']['members'][0]['steps'] <= 200
     )
     assert meta['uncertainty']['available'] and meta['calibration']['kind'] == 'variance_scale'
+    # the ensemble's noise persistence of the sampled runs is saved and reloaded with it
+    rho = meta['uncertainty']['calibration']['rollout_rho']
+    np.testing.assert_array_equal(m.rollout_rho, rho)
+    assert len(rho) == 3 and all(0.0 <= v < 1.0 for v in rho)
     assert main(['evaluate', '--model', str(model), '--data', str(a), '--no-free-run']) == 0
 
 

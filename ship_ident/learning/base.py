@@ -48,6 +48,9 @@ class Method(ABC):
         self.var_scale: Optional[np.ndarray] = None  # held-out recalibration, per DOF
         # held-out widening of the multi-step band (std factors per DOF; uncertainty_eval)
         self.rollout_scale: Optional[np.ndarray] = None
+        # held-out persistence of the one-step error: AR(1) coefficients of the noise draws of a
+        # sampled run, per DOF (uncertainty_eval; None: white draws)
+        self.rollout_rho: Optional[np.ndarray] = None
 
     # -- learning ---------------------------------------------------------------------------
     @abstractmethod

@@ -36,24 +36,23 @@ class BlockBootstrapError(ValueError):
     """Bad input to the block bootstrap (too few samples, wrong shapes, non-finite values)."""
 
 
-def block_length(x: np.ndarray) -> float:
+def _flat_top(x: np.ndarray):
     """
-    Politis & White's (2004) automatic block length of a series for the moving-block bootstrap.
+    Return ``(n, var, G, g0)`` of Politis & White's flat-top lag-window estimates of a series.
 
-    ``b = (2 G² / D)^(1/3) n^(1/3)`` with the flat-top lag window estimates
-    ``G = Σ λ(k/M) |k| R(k)`` and ``D = 4/3 g(0)²``, ``g(0) = Σ λ(k/M) R(k)`` (Patton, Politis &
-    White 2009 for the moving-block constant), ``M = 2 m̂``, ``m̂`` the first lag after which
-    ``K_n = max(5, sqrt(log10 n))`` autocorrelations in a row are inside ``±2 sqrt(log10 n / n)``.
-    Capped at ``min(3 sqrt(n), n / 3)``; a constant series has length 1.
+    ``g0 = Σ λ(k/M) R(k)`` estimates the long-run variance (2π times the spectral density at
+    frequency zero), ``G = Σ λ(k/M) |k| R(k)``; ``M = 2 m̂``, ``m̂`` the first lag after which
+    ``K_n = max(5, sqrt(log10 n))`` autocorrelations in a row are inside ``±2 sqrt(log10 n / n)``
+    (Politis 2003). ``var`` 0 (a constant series) leaves ``G`` and ``g0`` 0.
     """
     x = np.asarray(x, dtype=float).ravel()
     n = x.size
     if n < 8 or not np.all(np.isfinite(x)):
-        raise BlockBootstrapError(f'block length needs >= 8 finite samples, got {n}')
+        raise BlockBootstrapError(f'the flat-top estimates need >= 8 finite samples, got {n}')
     x = x - x.mean()
     var = float(x @ x) / n
     if not var > 0.0:
-        return 1.0
+        return n, 0.0, 0.0, 0.0
     kn = max(5, int(math.ceil(math.sqrt(math.log10(n)))))
     mmax = min(int(math.ceil(math.sqrt(n))) + kn, n - 1)
     R = np.array([float(x[: n - k] @ x[k:]) / n for k in range(mmax + 1)])
@@ -69,12 +68,36 @@ def block_length(x: np.ndarray) -> float:
     t = np.abs(k) / M
     lam = np.where(t <= 0.5, 1.0, np.where(t <= 1.0, 2.0 * (1.0 - t), 0.0))
     Rk = R[np.abs(k)]
-    G = float(np.sum(lam * np.abs(k) * Rk))
-    g0 = float(np.sum(lam * Rk))
-    if not g0 > 0.0:
+    return n, var, float(np.sum(lam * np.abs(k) * Rk)), float(np.sum(lam * Rk))
+
+
+def block_length(x: np.ndarray) -> float:
+    """
+    Politis & White's (2004) automatic block length of a series for the moving-block bootstrap.
+
+    ``b = (2 G² / D)^(1/3) n^(1/3)`` with the flat-top lag window estimates ``G`` and ``D = 4/3
+    g(0)²`` of :func:`_flat_top` (Patton, Politis & White 2009 for the moving-block constant).
+    Capped at ``min(3 sqrt(n), n / 3)``; a constant series has length 1.
+    """
+    n, var, G, g0 = _flat_top(x)
+    if not var > 0.0 or not g0 > 0.0:
         return 1.0
     b = (2.0 * G * G / (4.0 / 3.0 * g0 * g0)) ** (1.0 / 3.0) * n ** (1.0 / 3.0)
     return float(min(max(b, 1.0), 3.0 * math.sqrt(n), n / 3.0))
+
+
+def long_run_variance_ratio(x: np.ndarray) -> float:
+    """
+    Return the long-run variance of a series over its variance (1 for white noise).
+
+    The flat-top estimate ``g0`` of :func:`_flat_top` over the sample variance; above 1 when the
+    series persists (an AR(1) with coefficient ρ: (1 + ρ) / (1 − ρ)), below 1 when it alternates.
+    A constant series gives 1. Never below 0 (a negative flat-top estimate is cut to 0).
+    """
+    _, var, _, g0 = _flat_top(x)
+    if not var > 0.0:
+        return 1.0
+    return float(max(g0, 0.0) / var)
 
 
 def moving_block_indices(n: int, length: int, rng: np.random.Generator) -> np.ndarray:

@@ -732,8 +732,11 @@ def calibrate(
     """
     Fit and set ``method.var_scale`` on the held-out trajectories (``widen_only``: scales >= 1).
 
-    ``rollout``: then also ``method.rollout_scale``, the widening of the multi-step band
-    (:func:`ship_ident.uncertainty_eval.fit_rollout_scale`), on the same trajectories.
+    ``rollout``: then also (an ensemble) ``method.rollout_rho``, the persistence of the noise
+    draws of a sampled run (:func:`ship_ident.uncertainty_eval.fit_noise_persistence`), and
+    ``method.rollout_scale``, the widening of the multi-step band
+    (:func:`ship_ident.uncertainty_eval.fit_rollout_scale`, with those draws), on the same
+    trajectories.
 
     Returns the record (None when the method has no covariance or there is nothing to calibrate
     on).
@@ -754,8 +757,11 @@ def calibrate(
     rec = fit_variance_scale(method, np.concatenate(X), np.concatenate(Y), level, widen_only)
     method.var_scale = np.asarray(rec['scale'], dtype=float)
     if rollout:
-        from ship_ident.uncertainty_eval import fit_rollout_scale
+        from ship_ident.uncertainty_eval import fit_noise_persistence, fit_rollout_scale
 
+        if isinstance(method, Ensemble):
+            rec.update(fit_noise_persistence(method, X, Y))
+            method.rollout_rho = np.asarray(rec['rollout_rho'], dtype=float)
         ro = fit_rollout_scale(method, trajs, level)
         if ro is not None:
             rec.update(ro)
@@ -842,8 +848,16 @@ def apply_uncertainty_state(method: Method, state) -> None:
             raise MethodError(
                 f'uncertainty rollout scale must be 3 positive numbers, got {cal!r:.80}'
             )
+    rho = cal.get('rollout_rho')
+    if rho is not None:
+        rho = np.asarray(rho, dtype=float)
+        if rho.shape != (N_OUT,) or not np.all((rho >= 0.0) & (rho < 1.0)):
+            raise MethodError(
+                f'uncertainty rollout rho must be 3 numbers in [0, 1), got {cal!r:.80}'
+            )
     method.var_scale = sc
     method.rollout_scale = ro
+    method.rollout_rho = rho
     method.calibration = dict(cal)
 
 

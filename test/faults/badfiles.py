@@ -204,6 +204,11 @@ def bad_model_dirs(tmp: Path):
         [('rollout scale',)],
         edit_meta=lambda m: m['uncertainty']['calibration'].update(rollout_scale=[1.0, -2.0, 3.0]),
     )
+    add(
+        'bad_rollout_rho',
+        [('rollout rho',)],
+        edit_meta=lambda m: m['uncertainty']['calibration'].update(rollout_rho=[0.0, 0.5, 1.0]),
+    )
     # the block-bootstrap parameter covariance (rls fitted offline) and its block lengths
     neg = dict(tensors, boot_cov=-np.abs(tensors['boot_cov']))
     add('negative_boot_cov', [('boot_cov', 'negative')], weights=_safetensors(neg))

@@ -221,3 +221,19 @@ def test_ensemble_center_and_without_one(tmp_path):
     f = Ensemble('mlp', k=2, max_steps=20, width=8, seed=3, center=False)
     f.fit(S, S_next)
     assert f.center is None
+
+
+def test_long_run_variance_ratio():
+    from ship_ident.learning.block_bootstrap import long_run_variance_ratio
+
+    rng = np.random.default_rng(3)
+    assert 0.7 < long_run_variance_ratio(rng.standard_normal(4000)) < 1.4
+    x = np.zeros(4000)
+    w = rng.standard_normal(4000)
+    for k in range(1, x.size):
+        x[k] = 0.8 * x[k - 1] + w[k]
+    assert 5.0 < long_run_variance_ratio(x) < 14.0  # (1 + 0.8) / (1 - 0.8) = 9
+    assert long_run_variance_ratio(w[1:] - w[:-1]) < 0.3  # an alternating series: about 0
+    assert long_run_variance_ratio(np.ones(50)) == 1.0
+    with pytest.raises(bb.BlockBootstrapError):
+        long_run_variance_ratio(np.ones(5))

@@ -352,6 +352,7 @@ def test_rollout_scale_keeps_a_correct_band_and_widens_a_biased_one():
         A = a_true
     held, fresh = _trajectory(900, 8), _trajectory(900, 9)
     rec = calibrate(biased, [held])
+    assert 'rollout_rho' not in rec and biased.rollout_rho is None  # analytic: white draws
     c = np.asarray(rec['rollout_scale'])
     np.testing.assert_array_equal(biased.rollout_scale, c)
     assert np.all(c >= 1.0) and np.max(c) > 1.5, rec
@@ -360,3 +361,82 @@ def test_rollout_scale_keeps_a_correct_band_and_widens_a_biased_one():
     biased.rollout_scale = None
     raw = free_run_summary(biased, [fresh], n_samples=60)['coverage_95']['mean']
     assert raw < 0.3 and widened >= 0.75, (raw, widened, rec)
+
+
+def test_noise_draws_of_a_run_are_ar1_with_the_one_step_variance(mlp_ensemble):
+    """An ensemble run's standard-normal draws: unit variance, lag-1 autocorrelation rho."""
+    from ship_ident.uncertainty_eval import _Draws
+
+    rho = np.array([0.0, 0.6, 0.95])
+    d = _Draws(mlp_ensemble, 399, np.random.default_rng(0), rollout_rho=rho)
+    assert d.J == 399
+    E = np.stack([d._noise(399) for _ in range(400)])  # (steps, runs, 3)
+    np.testing.assert_allclose(E.var(axis=(0, 1)), 1.0, rtol=0.08)
+    lag1 = [np.mean(E[1:, :, i] * E[:-1, :, i]) / np.mean(E[:, :, i] ** 2) for i in range(3)]
+    np.testing.assert_allclose(lag1, rho, atol=0.03)
+    d.reset()
+    assert abs(np.mean(d._noise(399)[:, 2] * E[-1, :, 2])) < 0.15  # a new run does not follow
+    # an analytic method draws its whole covariance: white (fit_noise_persistence)
+    m = make_method('arx')
+    m.fit(*linear_data(2000, 0))
+    np.testing.assert_array_equal(_Draws(m, 50, np.random.default_rng(0), rollout_rho=rho).rho, 0)
+
+
+def test_ensemble_noise_persistence_widens_the_band_of_a_persistent_error():
+    """
+    Check the held-out noise persistence of an ensemble (``calibrate``, ensembles only).
+
+    Its members learn a rudder 40 % weaker than the real one: the one-step error persists while
+    the rudder is held. The held-out errors give ρ > 0.5, and the AR(1) noise draws cover more of
+    runs never seen than white draws with the same calibration.
+    """
+    from ship_ident.data import transitions
+    from ship_ident.learning.uncertainty import calibrate
+    from ship_ident.uncertainty_eval import free_run_summary
+
+    global A
+    a_true = A
+    try:
+        A = a_true.copy()
+        A[:, 3] *= 0.6
+        e = Ensemble('mlp', k=3, max_steps=600, width=32, seed=2)
+        e.fit(*transitions([_trajectory(3000, 7)]))
+    finally:
+        A = a_true
+    rec = calibrate(e, [_trajectory(900, 8)])
+    rho = np.asarray(rec['rollout_rho'])
+    np.testing.assert_array_equal(e.rollout_rho, rho)
+    assert np.max(rho) > 0.5 and np.all((rho >= 0.0) & (rho < 1.0)), rec
+    fresh = [_trajectory(900, s) for s in (9, 11)]
+
+    def band(persistence):
+        e.rollout_rho = persistence
+        return np.mean(
+            [free_run_summary(e, [f], n_samples=60)['coverage_95']['mean'] for f in fresh]
+        )
+
+    persistent, white = band(rho), band(None)
+    assert persistent > white + 0.05, (persistent, white, rec)
+
+
+@pytest.mark.parametrize('rho', [[0.0, 0.5, 1.0], [0.0, -0.1, 0.5], [0.1, float('nan'), 0.2]])
+def test_bad_rollout_rho_is_refused(rho):
+    from ship_ident.learning.uncertainty import apply_uncertainty_state
+
+    m = make_method('arx')
+    with pytest.raises(MethodError, match='rollout rho'):
+        apply_uncertainty_state(m, {'calibration': {'scale': [1, 1, 1], 'rollout_rho': rho}})
+    apply_uncertainty_state(m, {'calibration': {'scale': [1, 1, 1]}})
+    assert m.rollout_rho is None  # a record from before the persistence: white draws
+
+
+def test_position_band_of_diverged_runs_is_outside_not_an_error():
+    from ship_ident.uncertainty_eval import _position_m2
+
+    rng = np.random.default_rng(0)
+    P = rng.standard_normal((20, 3, 2))
+    P[:, 1] *= 1e300  # overflows in the covariance
+    P[3, 2] = np.inf
+    m2, C = _position_m2(P, np.zeros((3, 2)))
+    assert np.isfinite(m2[0]) and m2[0] < 10.0 and np.all(np.isinf(m2[1:]))
+    assert np.all(np.isfinite(C[0]))
