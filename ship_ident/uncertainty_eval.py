@@ -363,6 +363,11 @@ def free_run_summary(
         'n_samples': int(n_samples),
         'sampling': (
             'members x noise draws'
+            + (
+                ' (AR(1) per DOF, rho ' + ', '.join(f'{v:.3f}' for v in method.rollout_rho) + ')'
+                if getattr(method, 'rollout_rho', None) is not None
+                else ''
+            )
             if isinstance(method, Ensemble)
             else 'predictive-covariance draws'
         ),
