@@ -829,6 +829,14 @@ def uncertainty_state(method: Method) -> dict:
     return out
 
 
+def _record_vector(value) -> np.ndarray:
+    """A calibration record's list as floats; what is not numbers gives an empty array."""
+    try:
+        return np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        return np.empty(0)
+
+
 def apply_uncertainty_state(method: Method, state) -> None:
     """Set the calibration recorded by :func:`uncertainty_state` (a bad record is refused)."""
     if not isinstance(state, dict):
@@ -836,21 +844,21 @@ def apply_uncertainty_state(method: Method, state) -> None:
     cal = state.get('calibration')
     if cal is None:
         return
-    sc = np.asarray(cal.get('scale') if isinstance(cal, dict) else None, dtype=float)
+    sc = _record_vector(cal.get('scale') if isinstance(cal, dict) else None)
     if sc.shape != (N_OUT,) or not np.all(np.isfinite(sc)) or np.any(sc <= 0):
         raise MethodError(
             f'uncertainty calibration scale must be 3 positive numbers, got {cal!r:.80}'
         )
     ro = cal.get('rollout_scale')
     if ro is not None:
-        ro = np.asarray(ro, dtype=float)
+        ro = _record_vector(ro)
         if ro.shape != (N_OUT,) or not np.all(np.isfinite(ro)) or np.any(ro <= 0):
             raise MethodError(
                 f'uncertainty rollout scale must be 3 positive numbers, got {cal!r:.80}'
             )
     rho = cal.get('rollout_rho')
     if rho is not None:
-        rho = np.asarray(rho, dtype=float)
+        rho = _record_vector(rho)
         if rho.shape != (N_OUT,) or not np.all((rho >= 0.0) & (rho < 1.0)):
             raise MethodError(
                 f'uncertainty rollout rho must be 3 numbers in [0, 1), got {cal!r:.80}'

@@ -419,7 +419,9 @@ def test_ensemble_noise_persistence_widens_the_band_of_a_persistent_error():
     assert persistent > white + 0.05, (persistent, white, rec)
 
 
-@pytest.mark.parametrize('rho', [[0.0, 0.5, 1.0], [0.0, -0.1, 0.5], [0.1, float('nan'), 0.2]])
+@pytest.mark.parametrize(
+    'rho', [[0.0, 0.5, 1.0], [0.0, -0.1, 0.5], [0.1, float('nan'), 0.2], ['a', 'b', 'c'], {}]
+)
 def test_bad_rollout_rho_is_refused(rho):
     from ship_ident.learning.uncertainty import apply_uncertainty_state
 
