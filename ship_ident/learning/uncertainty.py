@@ -830,7 +830,7 @@ def uncertainty_state(method: Method) -> dict:
 
 
 def _record_vector(value) -> np.ndarray:
-    """A calibration record's list as floats; what is not numbers gives an empty array."""
+    """Return a calibration record's list as floats (an empty array for what is not numbers)."""
     try:
         return np.asarray(value, dtype=float)
     except (TypeError, ValueError):
