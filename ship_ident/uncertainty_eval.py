@@ -289,8 +289,8 @@ def _position_m2(P: np.ndarray, truth: np.ndarray):
         tr = np.trace(C, axis1=-2, axis2=-1)
         C = C + (1e-9 + 1e-12 * np.where(np.isfinite(tr), tr, 0.0))[:, None, None] * np.eye(2)
         e = truth - mu
+        # finite: positive definite (the ridge above bounds its condition number by 1e12)
         ok = np.all(np.isfinite(C), axis=(-2, -1)) & np.all(np.isfinite(e), axis=-1)
-        ok &= np.abs(np.linalg.det(np.where(ok[:, None, None], C, np.eye(2)))) > 0.0
         Ci = np.linalg.inv(np.where(ok[:, None, None], C, np.eye(2)))
         e = np.where(ok[:, None], e, 0.0)
         m2 = np.einsum('ta,tab,tb->t', e, Ci, e)
@@ -354,6 +354,12 @@ def free_run_summary(
         )
     if not ws:
         return None
+    sampling = 'predictive-covariance draws'
+    if isinstance(method, Ensemble):
+        rho = getattr(method, 'rollout_rho', None)
+        sampling = 'members x noise draws' + (
+            '' if rho is None else f' (AR(1) per DOF, rho {", ".join(f"{v:.3f}" for v in rho)})'
+        )
     W = float(sum(ws))
     c = per_dof(np.sum(covs, axis=0) / W)
     c['position'] = _num(sum(pos) / W)
@@ -361,16 +367,7 @@ def free_run_summary(
         'coverage_95': c,
         'mean_band_width_95': per_dof(np.sum(widths, axis=0) / W),
         'n_samples': int(n_samples),
-        'sampling': (
-            'members x noise draws'
-            + (
-                ' (AR(1) per DOF, rho ' + ', '.join(f'{v:.3f}' for v in method.rollout_rho) + ')'
-                if getattr(method, 'rollout_rho', None) is not None
-                else ''
-            )
-            if isinstance(method, Ensemble)
-            else 'predictive-covariance draws'
-        ),
+        'sampling': sampling,
         'per_file': per_file,
     }
 

@@ -330,9 +330,7 @@ class Ensemble(Method):
                 idx = np.sort(moving_block_indices(M, self.block_length, rng))  # time order
             else:
                 idx = np.arange(M)
-            logs.append(
-                self._fit_model(m, S[idx], S_next[idx], per_budget, callback, i, f'member {i}')
-            )
+            logs.append(self._fit_model(m, S[idx], S_next[idx], per_budget, callback, i))
             e = self._member_predict(m, S, S_next)[idx] - S_next[idx, :N_OUT]
             second += e.T @ e / max(1, e.shape[0])
         self.noise_cov = second / self.k
@@ -343,9 +341,7 @@ class Ensemble(Method):
             self.center = make_method(
                 self.base, seed=self.member_seed(self.k), **self.hyperparameters
             )
-            center_log = self._fit_model(
-                self.center, S, S_next, per_budget, callback, 'center', 'center'
-            )
+            center_log = self._fit_model(self.center, S, S_next, per_budget, callback, 'center')
         self._invalidate()
         return {
             'center': center_log,
@@ -360,13 +356,14 @@ class Ensemble(Method):
             'members': logs,
         }
 
-    def _fit_model(self, m: Method, S, S_next, budget, callback, label, what: str) -> dict:
-        """Fit one member or the center (``label`` in the callback's ``member``); its log."""
+    def _fit_model(self, m: Method, S, S_next, budget, callback, label) -> dict:
+        """Fit member ``label`` (an index) or the ``'center'``; return its log."""
         if hasattr(m, '_torch_nets'):
             m._torch_nets()  # import torch and build the networks outside the model's budget
         cb = None if callback is None else (lambda info: callback(dict(info, member=label)))
         log = m.fit(S, S_next, budget_s=budget, callback=cb)
         if not m.ready:
+            what = 'center' if label == 'center' else f'member {label}'
             raise MethodError(
                 f'{self.name}: ensemble {what} did not learn within its budget of {budget} s'
             )
@@ -829,12 +826,24 @@ def uncertainty_state(method: Method) -> dict:
     return out
 
 
-def _record_vector(value) -> np.ndarray:
-    """Return a calibration record's list as floats (an empty array for what is not numbers)."""
+def _record_vector(cal, key: str, name: str, valid, what: str, required: bool = False):
+    """
+    Return the calibration record's 3-vector ``key``, checked by ``valid`` (None when absent).
+
+    ``valid(a)`` tells which floats are acceptable; a value that is not 3 such numbers (or not
+    numbers at all), or a ``required`` one that is absent, raises MethodError: "uncertainty
+    ``name`` must be ``what``".
+    """
+    value = cal.get(key) if isinstance(cal, dict) else None
+    if value is None and not required:
+        return None
     try:
-        return np.asarray(value, dtype=float)
+        a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        return np.empty(0)
+        a = np.empty(0)
+    if a.shape != (N_OUT,) or not np.all(valid(a)):
+        raise MethodError(f'uncertainty {name} must be {what}, got {cal!r:.80}')
+    return a
 
 
 def apply_uncertainty_state(method: Method, state) -> None:
@@ -844,25 +853,17 @@ def apply_uncertainty_state(method: Method, state) -> None:
     cal = state.get('calibration')
     if cal is None:
         return
-    sc = _record_vector(cal.get('scale') if isinstance(cal, dict) else None)
-    if sc.shape != (N_OUT,) or not np.all(np.isfinite(sc)) or np.any(sc <= 0):
-        raise MethodError(
-            f'uncertainty calibration scale must be 3 positive numbers, got {cal!r:.80}'
-        )
-    ro = cal.get('rollout_scale')
-    if ro is not None:
-        ro = _record_vector(ro)
-        if ro.shape != (N_OUT,) or not np.all(np.isfinite(ro)) or np.any(ro <= 0):
-            raise MethodError(
-                f'uncertainty rollout scale must be 3 positive numbers, got {cal!r:.80}'
-            )
-    rho = cal.get('rollout_rho')
-    if rho is not None:
-        rho = _record_vector(rho)
-        if rho.shape != (N_OUT,) or not np.all((rho >= 0.0) & (rho < 1.0)):
-            raise MethodError(
-                f'uncertainty rollout rho must be 3 numbers in [0, 1), got {cal!r:.80}'
-            )
+
+    def positive(a):
+        return np.isfinite(a) & (a > 0)
+
+    sc = _record_vector(
+        cal, 'scale', 'calibration scale', positive, '3 positive numbers', required=True
+    )
+    ro = _record_vector(cal, 'rollout_scale', 'rollout scale', positive, '3 positive numbers')
+    rho = _record_vector(
+        cal, 'rollout_rho', 'rollout rho', lambda a: (a >= 0) & (a < 1), '3 numbers in [0, 1)'
+    )
     method.var_scale = sc
     method.rollout_scale = ro
     method.rollout_rho = rho
