@@ -27,9 +27,12 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-#: bootstrap resamples per block length (the covariance of 35 coefficients is a sample covariance
-#: of this many fits; 50 keeps its relative error near 1 / sqrt(25) = 20 % at a few ms per fit)
-N_BOOT = 50
+#: bootstrap resamples per block length: the covariance of 35 coefficients is a sample covariance
+#: of this many fits, its relative error about sqrt(2 / N_BOOT) (7 %) for light tails and more
+#: for the heavy ones of resamples that miss a manoeuvre's turn. Measured (docs/uncertainty.md,
+#: "Bootstrap resamples"): with 50, `rls`'s 95 % coverage of r on the USV test bag ranged
+#: 0.879-0.962 over six seeds; with 400, 0.902-0.930 over four. About 0.3 s per 1000 samples.
+N_BOOT = 400
 
 
 class BlockBootstrapError(ValueError):
@@ -147,12 +150,13 @@ def parameter_covariance(
         cols = np.flatnonzero(lengths == L)
         ths = np.empty((n_boot, p, cols.size))
         for b in range(n_boot):
-            idx = moving_block_indices(n, L, rng)
-            Pb, wb = Phi[idx], w[idx]
-            Pw = Pb * wb[:, None]
-            sw = float(wb.sum())
-            A = Pw.T @ Pb / sw + reg
-            B = Pw.T @ T[idx][:, cols] / sw
+            # the resample's weighted normal equations: each sample counted as often as the
+            # drawn blocks cover it (no copy of the resampled rows)
+            c = np.bincount(moving_block_indices(n, L, rng), minlength=n) * w
+            Pw = Phi * c[:, None]
+            sw = float(c.sum())
+            A = Pw.T @ Phi / sw + reg
+            B = Pw.T @ T[:, cols] / sw
             try:
                 ths[b] = np.linalg.solve(A, B)
             except np.linalg.LinAlgError:

@@ -65,7 +65,9 @@ def test_least_squares_variance_grows_away_from_the_data():
     m.fit(*linear_data(3000, 0, lo=-0.5, hi=0.5))
     _, cov_in = m.predict_dist(np.array([0.1, 0.1, 0.1, 0.1]))
     _, cov_out = m.predict_dist(np.array([1.5, 1.5, 1.5, 1.5]) * m.scaler.scale)
-    assert np.all(np.diag(cov_out) > 3 * np.diag(cov_in))
+    # the textbook ratio sigma^2 (1 + phi' P phi) out / in is 3.26 here; the bootstrap's estimate
+    # of it is a sample of N_BOOT fits (2.99-3.56 per DOF at seed 0)
+    assert np.all(np.diag(cov_out) > 2.5 * np.diag(cov_in))
 
 
 def test_online_least_squares_and_rls_have_covariance():
