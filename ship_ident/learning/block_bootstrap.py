@@ -110,6 +110,56 @@ def moving_block_indices(n: int, length: int, rng: np.random.Generator) -> np.nd
     return (starts[:, None] + np.arange(length)[None, :]).ravel()[:n]
 
 
+#: resamples and samples per matrix product of :func:`_resample_fits` (bounds its memory to a few
+#: tens of MB whatever the data's length)
+_CHUNK_RESAMPLES = 100
+_CHUNK_SAMPLES = 4096
+
+
+def _resample_fits(Phi, T, w, reg, length: int, n_boot: int, rng) -> np.ndarray:
+    """
+    Return the (n_boot, p, q) least-squares coefficients of moving-block resamples of (Phi, T).
+
+    A resample counts each sample as often as its drawn blocks cover it, so its weighted normal
+    equations are ``Σ c_t w_t φ_t φ_tᵀ`` and ``Σ c_t w_t φ_t y_tᵀ``: for a chunk of resamples, one
+    matrix product of their (resamples × samples) counts with the samples' outer products (the
+    upper triangle of ``φ φᵀ``, and ``φ yᵀ``), then one batched solve.
+    """
+    n, p = Phi.shape
+    q = T.shape[1]
+    iu, ju = np.triu_indices(p)
+    out = np.empty((n_boot, p, q))
+    for b0 in range(0, n_boot, _CHUNK_RESAMPLES):
+        nb = min(_CHUNK_RESAMPLES, n_boot - b0)
+        C = np.empty((nb, n))
+        for i in range(nb):
+            C[i] = np.bincount(moving_block_indices(n, length, rng), minlength=n)
+        C *= w
+        G = np.zeros((nb, iu.size))
+        R = np.zeros((nb, p * q))
+        for a in range(0, n, _CHUNK_SAMPLES):
+            z = slice(a, a + _CHUNK_SAMPLES)
+            P = Phi[z]
+            G += C[:, z] @ (P[:, iu] * P[:, ju])
+            R += C[:, z] @ (P[:, :, None] * T[z, None, :]).reshape(P.shape[0], p * q)
+        sw = C.sum(axis=1)[:, None, None]
+        A = np.empty((nb, p, p))
+        A[:, iu, ju] = G
+        A[:, ju, iu] = G
+        A /= sw
+        A += reg
+        B = R.reshape(nb, p, q) / sw
+        try:
+            out[b0:b0 + nb] = np.linalg.solve(A, B)
+        except np.linalg.LinAlgError:
+            for i in range(nb):
+                try:
+                    out[b0 + i] = np.linalg.solve(A[i], B[i])
+                except np.linalg.LinAlgError:
+                    out[b0 + i] = np.linalg.lstsq(A[i], B[i], rcond=None)[0]
+    return out
+
+
 def parameter_covariance(
     Phi: np.ndarray,
     T: np.ndarray,
@@ -148,19 +198,7 @@ def parameter_covariance(
     cov = np.zeros((q, p, p))
     for L in sorted(set(lengths.tolist())):
         cols = np.flatnonzero(lengths == L)
-        ths = np.empty((n_boot, p, cols.size))
-        for b in range(n_boot):
-            # the resample's weighted normal equations: each sample counted as often as the
-            # drawn blocks cover it (no copy of the resampled rows)
-            c = np.bincount(moving_block_indices(n, L, rng), minlength=n) * w
-            Pw = Phi * c[:, None]
-            sw = float(c.sum())
-            A = Pw.T @ Phi / sw + reg
-            B = Pw.T @ T[:, cols] / sw
-            try:
-                ths[b] = np.linalg.solve(A, B)
-            except np.linalg.LinAlgError:
-                ths[b] = np.linalg.lstsq(A, B, rcond=None)[0]
+        ths = _resample_fits(Phi, T[:, cols], w, reg, L, n_boot, rng)
         D = ths - ths.mean(axis=0)
         for j, d in enumerate(cols):
             cov[d] = D[:, :, j].T @ D[:, :, j] / (n_boot - 1)

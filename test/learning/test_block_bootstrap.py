@@ -51,6 +51,34 @@ def _ols(Phi, T):
     return np.linalg.lstsq(Phi, T, rcond=None)[0]
 
 
+def test_resample_fits_are_the_fits_of_the_resampled_rows(monkeypatch):
+    # the counts' normal equations (chunked over resamples and samples) equal a weighted least
+    # squares on the gathered rows of the same draws, a near-singular resample included
+    monkeypatch.setattr(bb, '_CHUNK_RESAMPLES', 7)
+    monkeypatch.setattr(bb, '_CHUNK_SAMPLES', 50)
+    rng = np.random.default_rng(4)
+    n, p = 230, 5
+    Phi = rng.standard_normal((n, p))
+    Phi[:, 4] = 1.0
+    T = Phi @ rng.standard_normal((p, 2)) + rng.standard_normal((n, 2))
+    w = 0.99 ** np.arange(n)[::-1]
+    reg = np.diag(np.r_[np.full(p - 1, 1e-3), 0.0])
+    got = bb._resample_fits(Phi, T, w, reg, 9, 20, np.random.default_rng(11))
+    draws = np.random.default_rng(11)
+    for b in range(20):
+        idx = bb.moving_block_indices(n, 9, draws)
+        P, Y, wb = Phi[idx], T[idx], w[idx]
+        A = (P * wb[:, None]).T @ P / wb.sum() + reg
+        np.testing.assert_allclose(
+            got[b], np.linalg.solve(A, (P * wb[:, None]).T @ Y / wb.sum()), rtol=1e-9, atol=1e-12
+        )
+    # a column that no resample excites: the batched solve falls back per resample, finite
+    Phi0 = Phi.copy()
+    Phi0[:, 2] = 0.0
+    th = bb._resample_fits(Phi0, T, w, np.zeros((p, p)), 9, 10, np.random.default_rng(2))
+    assert th.shape == (10, p, 2) and np.all(np.isfinite(th))
+
+
 def test_white_residuals_give_the_textbook_covariance():
     rng = np.random.default_rng(2)
     Phi, T = _regression(1500, 0.0, rng)
