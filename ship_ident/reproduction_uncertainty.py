@@ -48,6 +48,7 @@ COLUMNS = [
     'Cov mean',
     'NLL',
     'Std r',
+    'Epi r',
     'FR cov',
     'FR pos cov',
     'RMSE',
@@ -125,6 +126,7 @@ def _row(case, label, res) -> list:
         c.get('mean'),
         one.get('nll'),
         (one.get('mean_std') or {}).get('r'),
+        (one.get('mean_epistemic_std') or {}).get('r'),
         fc.get('mean'),
         fc.get('position'),
         res['one_step']['rmse']['mean'],
@@ -220,7 +222,8 @@ def table_uncertainty(ctx, runs: Sequence[str] = RUNS, ensemble: Optional[int] =
         'notes': [
             'Coverage: share of samples whose measured next value lies in the predicted central '
             '95 % interval (target 0.90-0.98). NLL: mean 3-D Gaussian negative log-likelihood, '
-            'MaxAbs units. Std r: mean predicted 1-sigma of r, MaxAbs units.',
+            'MaxAbs units. Std r: mean predicted 1-sigma of r, MaxAbs units; Epi r: its '
+            'epistemic part, the ensemble members\' spread (ensembles only).',
             'FR cov: share of free-run time steps inside the 95 % band of 50 sampled runs (mean '
             'of u, v, r); FR pos cov: inside the 95 % position ellipse.',
             'Neural methods: ensembles of K = 5 (bootstrap, own seeds, each member the budget), '

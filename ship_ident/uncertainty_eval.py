@@ -8,7 +8,9 @@ How far a model's predictive distribution can be trusted: coverage, NLL, multi-s
 * ``one_step.nll``: the mean Gaussian negative log-likelihood of the measured next [u, v, r] under
   N(mean, cov), in the model's MaxAbs units (per sample, the 3-D density; ``nll_per_dof`` the 1-D
   ones);
-* ``one_step.mean_std.{u,v,r}``: the mean predicted std (MaxAbs units);
+* ``one_step.mean_std.{u,v,r}``: the mean predicted std (MaxAbs units); for an ensemble also
+  ``mean_noise_std`` and ``mean_epistemic_std`` (:func:`ensemble_split`: the members' residual
+  noise, the same everywhere, and their spread, which grows away from the training data);
 * ``one_step.reliability``: observed coverage of the central 50/80/90/95/99 % intervals;
 * ``free_run``: a 95 % band of u, v, r and of the position by trajectory sampling
   (:func:`sample_free_run`): ``n_samples`` runs from the first evaluated sample fed the measured
@@ -583,6 +585,8 @@ def uncertainty_summary(
         'calibrated': getattr(method, 'var_scale', None) is not None,
         'one_step': one_step_summary(Y, M, C, scale) if Y.shape[0] else None,
     }
+    if out['one_step'] is not None and isinstance(method, Ensemble):
+        out['one_step'].update(ensemble_split(method, C, scale))
     if do_free_run:
         out['free_run'] = free_run_summary(method, trajs, from_fraction, n_samples)
     if horizons:
@@ -609,6 +613,25 @@ def uncertainty_summary(
                 key: dict(hs[str(k)], steps=k) for key, k in steps.items() if str(k) in hs
             }
     return out
+
+
+def ensemble_split(method: Ensemble, C: np.ndarray, scale: np.ndarray) -> dict:
+    """
+    Split an ensemble's mean predicted std into its noise and its epistemic part (MaxAbs units).
+
+    ``C`` (N, 3, 3) its calibrated one-step covariances. The noise part is the (calibrated)
+    members' residual covariance, the same for every state; the epistemic part the members'
+    spread, ``C - noise`` per DOF: the part that grows on states unlike the training data.
+    Returns ``mean_noise_std`` and ``mean_epistemic_std``, each ``{u, v, r, mean}``.
+    """
+    vs = getattr(method, 'var_scale', None)
+    noise = np.diag(method.noise_cov) * (1.0 if vs is None else np.asarray(vs, dtype=float))
+    total = np.diagonal(C, axis1=-2, axis2=-1)
+    epi = np.sqrt(np.maximum(total - noise, 0.0)) / scale
+    return {
+        'mean_noise_std': per_dof(np.sqrt(np.maximum(noise, 0.0)) / scale),
+        'mean_epistemic_std': per_dof(np.mean(epi, axis=0)),
+    }
 
 
 def prediction_std(method, traj: Trajectory, from_fraction: float = 0.0) -> Optional[np.ndarray]:

@@ -277,6 +277,32 @@ def _trajectory(n=1500, seed=0):
     )
 
 
+def test_ensemble_split_of_the_std_into_noise_and_spread(mlp_ensemble):
+    from ship_ident.uncertainty_eval import ensemble_split
+
+    e = mlp_ensemble
+    e.var_scale = np.array([1.5, 1.0, 2.0])
+    try:
+        near = np.full((50, 4), 0.2)
+        far = np.full((50, 4), 3.0)
+        _, c_near = e.predict_dist(near)
+        _, c_far = e.predict_dist(far)
+        scale = np.ones(3)
+        a, b = ensemble_split(e, c_near, scale), ensemble_split(e, c_far, scale)
+        noise = np.sqrt(np.diag(e.noise_cov) * e.var_scale)
+        for d, key in enumerate('uvr'):
+            # the calibrated noise part, the same for every state; the spread what is left of the
+            # variance, and it grows away from the training data
+            assert a['mean_noise_std'][key] == pytest.approx(noise[d])
+            assert b['mean_noise_std'][key] == pytest.approx(noise[d])
+            assert a['mean_noise_std'][key] ** 2 + a['mean_epistemic_std'][key] ** 2 == (
+                pytest.approx(c_near[0, d, d], rel=1e-9)
+            )
+        assert b['mean_epistemic_std']['mean'] > 3 * a['mean_epistemic_std']['mean']
+    finally:
+        e.var_scale = None
+
+
 def test_free_run_band_covers_a_correct_model():
     from ship_ident.data import transitions
     from ship_ident.uncertainty_eval import free_run_summary, sample_free_run, uncertainty_summary
@@ -292,6 +318,7 @@ def test_free_run_band_covers_a_correct_model():
     assert 0.85 <= fr['coverage_95']['mean'] <= 1.0, fr
     u = uncertainty_summary(m, [test], 0.0, n_samples=40)
     assert u['available'] and 0.93 < u['one_step']['coverage_95']['mean'] < 0.97
+    assert 'mean_epistemic_std' not in u['one_step']  # an ensemble's split only
     assert set(u['one_step']['reliability']) == {'0.5', '0.8', '0.9', '0.95', '0.99'}
     assert (
         u['one_step']['nll'] is not None and u['free_run']['coverage_95']['position'] is not None
