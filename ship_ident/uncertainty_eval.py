@@ -650,6 +650,7 @@ __all__ = [
     'fit_rollout_scale',
     'fit_noise_persistence',
     'free_run_summary',
+    'ensemble_split',
     'gaussian_nll',
     'coverage',
     'prediction_std',

@@ -31,7 +31,8 @@ import numpy as np
 #: of this many fits, its relative error about sqrt(2 / N_BOOT) (7 %) for light tails and more
 #: for the heavy ones of resamples that miss a manoeuvre's turn. Measured (docs/uncertainty.md,
 #: "Bootstrap resamples"): with 50, `rls`'s 95 % coverage of r on the USV test bag ranged
-#: 0.879-0.962 over six seeds; with 400, 0.902-0.930 over four. About 0.3 s per 1000 samples.
+#: 0.879-0.962 over six seeds; with 400, 0.902-0.930 over four. 0.05-0.15 s per 1000 samples
+#: and block length (:func:`_resample_fits`).
 N_BOOT = 400
 
 
