@@ -149,9 +149,7 @@ class _Draws:
         self.eps = None  # each run's standard-normal noise of the last step
         self.noise_L = None
         if self.ens is not None:
-            vs = getattr(method, 'var_scale', None)
-            d = (np.sqrt(vs) if vs is not None else np.ones(3)) * self.c
-            self.noise_L = _noise_chol(self.ens.noise_cov * np.outer(d, d))
+            self.noise_L = _noise_chol(self.ens.noise_covariance() * np.outer(self.c, self.c))
 
     def reset(self) -> None:
         """Start new runs: the next step's noise does not follow the last one's."""
@@ -624,8 +622,7 @@ def ensemble_split(method: Ensemble, C: np.ndarray, scale: np.ndarray) -> dict:
     spread, ``C - noise`` per DOF: the part that grows on states unlike the training data.
     Returns ``mean_noise_std`` and ``mean_epistemic_std``, each ``{u, v, r, mean}``.
     """
-    vs = getattr(method, 'var_scale', None)
-    noise = np.diag(method.noise_cov) * (1.0 if vs is None else np.asarray(vs, dtype=float))
+    noise = np.diag(method.noise_covariance())
     total = np.diagonal(C, axis1=-2, axis2=-1)
     epi = np.sqrt(np.maximum(total - noise, 0.0)) / scale
     return {

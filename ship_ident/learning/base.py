@@ -100,10 +100,14 @@ class Method(ABC):
         Raises :class:`MethodError` when the method has no predictive distribution.
         """
         mean, cov = self._predict_dist(s)
-        if self.var_scale is not None:
-            d = np.sqrt(self.var_scale)
-            cov = cov * (d[:, None] * d[None, :])
-        return mean, cov
+        return mean, self.calibrated(cov)
+
+    def calibrated(self, cov: np.ndarray) -> np.ndarray:
+        """Return covariances (..., 3, 3) times the held-out variance scale, as predicted."""
+        if self.var_scale is None:
+            return cov
+        d = np.sqrt(self.var_scale)
+        return cov * (d[:, None] * d[None, :])
 
     # -- persistence ------------------------------------------------------------------------
     @abstractmethod

@@ -469,6 +469,10 @@ class Ensemble(Method):
     def has_uncertainty(self) -> bool:
         return self.ready and self.noise_cov is not None
 
+    def noise_covariance(self) -> np.ndarray:
+        """Return the noise part of every prediction's covariance (SI, 3 × 3, calibrated)."""
+        return self.calibrated(self.noise_cov)
+
     def predict_dist(self, s):
         """
         Predict as :meth:`Method.predict_dist`.
