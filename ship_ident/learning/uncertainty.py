@@ -100,7 +100,7 @@ class _Stack:
     coefficients on the SI terms (K, N_BASE, 3), the scales folded in; added to the output.
     """
 
-    def __init__(self, W, b, act, head, mul, residual, base=None):
+    def __init__(self, W, b, act, head, mul, residual, base=None, float32_weights=False):
         self.W, self.b, self.act, self.head, self.mul, self.residual = (
             W,
             b,
@@ -110,6 +110,8 @@ class _Stack:
             residual,
         )
         self.base = base
+        # the hidden-to-hidden weights are float32 values (trained and saved so): see _OneState
+        self.float32_weights = float32_weights
 
     def first(self, k: int) -> '_Stack':
         """Return the stack of the first ``k`` members (views of the same arrays)."""
@@ -121,6 +123,7 @@ class _Stack:
             None if self.mul is None else self.mul[:k],
             self.residual,
             None if self.base is None else self.base[:k],
+            self.float32_weights,
         )
 
     def __call__(self, x2: np.ndarray) -> np.ndarray:
@@ -148,6 +151,87 @@ class _Stack:
         if self.residual:
             z += x2[..., :N_OUT]
         return z
+
+
+class _OneState:
+    """
+    The predictive distribution of one state from a stack of K members and the center (last).
+
+    The single-state P-time of serving (``benchmarks/uncertainty.py --only ptime``), for the
+    residual parameterisation with a linear head (the default ``per-ddpg``), in one fused pass:
+
+    - the base's terms of the state (:func:`per_ddpg.base_features`: the state first, 1 last)
+      times one matrix give every network's first layer and every output's part that is linear in
+      the state (its least-squares base, the residual ``s[:3]`` and the last layer's bias);
+    - the members' hidden-to-hidden layers run in float32, their weights' own precision (trained
+      and saved as float32): six float64 128 × 128 layers are 0.8 MB, more than a core's L2 cache
+      here (512 KB), and that layer was half the time. The center's run in float64, so the mean is
+      the center's own ``predict`` to rounding; the covariance is the batch path's to about 1e-5
+      relative (test/learning/test_uncertainty.py);
+    - the variance scale is folded into the members' outputs and the noise part:
+      ``diag(d) (Zᵀ M Z + N) diag(d) = (Z d)ᵀ M (Z d) + N'`` with M the centring over K - 1.
+    """
+
+    def __init__(self, st: _Stack, k: int, noise_cov: np.ndarray, var_scale):
+        n = len(st.W) - 1
+        h = st.W[0].shape[2]
+        k1 = k + 1
+        self.k, self.h, self.act = k, h, st.act
+        first = np.zeros((N_BASE, k1 * h))
+        first[:4] = st.W[0].transpose(1, 0, 2).reshape(4, k1 * h)
+        first[N_BASE - 1] = st.b[0].reshape(k1 * h)
+        lin = np.zeros((N_BASE, k1 * N_OUT))
+        if st.base is not None:
+            lin += st.base.transpose(1, 0, 2).reshape(N_BASE, k1 * N_OUT)
+        col = np.arange(k1 * N_OUT)
+        lin[col % N_OUT, col] += 1.0  # + s[:3]
+        lin[N_BASE - 1] += st.b[n].reshape(k1 * N_OUT)
+        self.A = np.concatenate([first, lin], axis=1)
+        self.mid32 = [
+            (st.W[i][:k].astype(np.float32), st.b[i][:k].astype(np.float32)) for i in range(1, n)
+        ]
+        self.mid64 = [(st.W[i][k], st.b[i][k, 0]) for i in range(1, n)]
+        self.W_last = st.W[n]
+        self.d = np.ones(N_OUT) if var_scale is None else np.sqrt(np.asarray(var_scale, float))
+        self.M = (np.eye(k) - 1.0 / k) / (k - 1)
+        self.noise = noise_cov * np.outer(self.d, self.d)
+        self.key = (noise_cov, var_scale)
+
+    @staticmethod
+    def fits(st: Optional[_Stack], k: int) -> bool:
+        """Whether a stack with a center can take this path."""
+        if st is None or k < 2 or not st.float32_weights or st.mul is not None:
+            return False
+        if st.head not in (None, 'linear') or not st.residual:
+            return False
+        f = base_features(np.array([2.0, 3.0, 5.0, 7.0]))
+        return bool(np.all(f[:4] == [2.0, 3.0, 5.0, 7.0]) and f[-1] == 1.0)
+
+    def __call__(self, x: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+        k, h = self.k, self.h
+        nh = (k + 1) * h
+        o = base_features(x) @ self.A
+        a = self.act(o[:nh])
+        hm = a[: k * h].reshape(k, 1, h)
+        hc = a[k * h:]
+        if self.mid32:
+            hm = hm.astype(np.float32)
+        for (W, b), (Wc, bc) in zip(self.mid32, self.mid64):
+            hm = np.matmul(hm, W)
+            hm += b
+            hm = self.act(hm)
+            hc = hc @ Wc
+            hc += bc
+            hc = self.act(hc)
+        a = np.empty((k + 1, 1, h))
+        a[:k] = hm
+        a[k, 0] = hc
+        z = np.matmul(a, self.W_last).reshape(k + 1, N_OUT)
+        z += o[nh:].reshape(k + 1, N_OUT)
+        zs = z[:k] * self.d
+        cov = zs.T @ (self.M @ zs)
+        cov += self.noise
+        return z[k], cov
 
 
 def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
@@ -182,7 +266,9 @@ def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
                     for m in members
                 ]
             )
-        return _Stack(W, b, act, heads.pop(), mul, residual=not absolute, base=base)
+        return _Stack(
+            W, b, act, heads.pop(), mul, residual=not absolute, base=base, float32_weights=True
+        )
     if all(getattr(m, 'name', '') == 'mlp' for m in members):
         from ship_ident.learning.baselines import _activation_np
 
@@ -287,6 +373,7 @@ class Ensemble(Method):
     def _invalidate(self):
         self._stack = self._stack_c = None
         self._stack_built = False
+        self._one, self._one_ok = None, False
 
     def fit(self, S, S_next, budget_s=None, callback=None):
         S = np.asarray(S, dtype=float)
@@ -403,6 +490,8 @@ class Ensemble(Method):
                 self._stack_c, self._stack = st, st.first(self.k)
             else:
                 self._stack_c, self._stack = None, st
+            self._one = None
+            self._one_ok = self.center is not None and _OneState.fits(self._stack_c, self.k)
             self._stack_built = True
 
     def _all(self, s, with_center: bool = False) -> Tuple[np.ndarray, bool]:
@@ -484,6 +573,13 @@ class Ensemble(Method):
         st = self._stack if self.center is None else self._stack_c
         if st is not None and self.noise_cov is not None:
             x = np.asarray(s, dtype=float)
+            if x.shape == (4,) and self._one_ok:
+                one = self._one
+                if one is None or one.key[0] is not self.noise_cov or one.key[1] is not (
+                    self.var_scale
+                ):
+                    one = self._one = _OneState(st, self.k, self.noise_cov, self.var_scale)
+                return one(x)
             if x.shape == (4,):
                 z = st(x.reshape(1, 4)).reshape(-1, N_OUT)
                 zm = z[: self.k]
@@ -505,6 +601,8 @@ class Ensemble(Method):
         return super().predict_dist(s)
 
     _vs_cache = None
+    _one: Optional[_OneState] = None
+    _one_ok = False
 
     def _predict_dist(self, s):
         if not self.has_uncertainty:

@@ -188,10 +188,20 @@ def test_ensemble_of_per_ddpg_stacked_equals_its_members(activation):
     np.testing.assert_allclose(Z, loop, rtol=1e-9, atol=1e-12)
     one = np.stack([m.predict(S[7]) for m in e.members])  # a single state: the scalar path
     np.testing.assert_allclose(e.member_predictions(S[7:8])[:, 0], one, rtol=1e-9, atol=1e-12)
-    m1, c1 = e.predict_dist(S[0])
-    mb, cb = e.predict_dist(S[:3])
-    np.testing.assert_allclose(m1, mb[0], rtol=1e-12)
-    np.testing.assert_allclose(c1, cb[0], rtol=1e-9, atol=1e-15)
+    # one state: the fused pass (_OneState), the members' hidden layers in float32, the center's
+    # in float64: the mean is the center's prediction, the covariance the batch path's
+    for x in (S[0], S[11], np.array([3.0, -2.0, 1.5, 0.9])):  # the last far out of the data
+        m1, c1 = e.predict_dist(x)
+        mb, cb = e.predict_dist(x[None])
+        np.testing.assert_allclose(m1, mb[0], rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(m1, e.predict(x), rtol=1e-12, atol=1e-15)
+        np.testing.assert_allclose(c1, cb[0], rtol=1e-4, atol=1e-15)
+    assert e._one is not None
+    e.var_scale = np.array([4.0, 1.0, 0.25])  # a new scale is folded in again
+    c4 = e.predict_dist(S[0])[1]
+    e.var_scale = None
+    d = np.array([2.0, 1.0, 0.5])
+    np.testing.assert_allclose(c4, e.predict_dist(S[0])[1] * np.outer(d, d), rtol=1e-12)
 
 
 def test_old_model_directory_loads_without_uncertainty(tmp_path):
