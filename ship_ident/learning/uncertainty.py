@@ -177,22 +177,24 @@ class _OneState:
         h = st.W[0].shape[2]
         k1 = k + 1
         self.k, self.h, self.act = k, h, st.act
+        self.d = np.ones(N_OUT) if var_scale is None else np.sqrt(np.asarray(var_scale, float))
         first = np.zeros((N_BASE, k1 * h))
         first[:4] = st.W[0].transpose(1, 0, 2).reshape(4, k1 * h)
         first[N_BASE - 1] = st.b[0].reshape(k1 * h)
-        lin = np.zeros((N_BASE, k1 * N_OUT))
+        lin = np.zeros((N_BASE, k1, N_OUT))
         if st.base is not None:
-            lin += st.base.transpose(1, 0, 2).reshape(N_BASE, k1 * N_OUT)
-        col = np.arange(k1 * N_OUT)
-        lin[col % N_OUT, col] += 1.0  # + s[:3]
-        lin[N_BASE - 1] += st.b[n].reshape(k1 * N_OUT)
-        self.A = np.concatenate([first, lin], axis=1)
+            lin += st.base.transpose(1, 0, 2)
+        lin[range(N_OUT), :, range(N_OUT)] += 1.0  # + s[:3]
+        lin[N_BASE - 1] += st.b[n][:, 0]
+        lin[:, :k] *= self.d  # the members' outputs, scaled
+        self.A = np.concatenate([first, lin.reshape(N_BASE, k1 * N_OUT)], axis=1)
         self.mid32 = [
             (st.W[i][:k].astype(np.float32), st.b[i][:k].astype(np.float32)) for i in range(1, n)
         ]
         self.mid64 = [(st.W[i][k], st.b[i][k, 0]) for i in range(1, n)]
-        self.W_last = st.W[n]
-        self.d = np.ones(N_OUT) if var_scale is None else np.sqrt(np.asarray(var_scale, float))
+        dtype = np.float32 if self.mid32 else np.float64
+        self.W_members = (st.W[n][:k] * self.d).astype(dtype)  # (k, h, 3)
+        self.W_center = st.W[n][k]  # (h, 3)
         self.M = (np.eye(k) - 1.0 / k) / (k - 1)
         self.noise = noise_cov * np.outer(self.d, self.d)
         self.key = (noise_cov, var_scale)
@@ -223,15 +225,13 @@ class _OneState:
             hc = hc @ Wc
             hc += bc
             hc = self.act(hc)
-        a = np.empty((k + 1, 1, h))
-        a[:k] = hm
-        a[k, 0] = hc
-        z = np.matmul(a, self.W_last).reshape(k + 1, N_OUT)
-        z += o[nh:].reshape(k + 1, N_OUT)
-        zs = z[:k] * self.d
+        zs = np.matmul(hm, self.W_members).reshape(k, N_OUT)  # the members, times d
+        zs = zs + o[nh: nh + k * N_OUT].reshape(k, N_OUT)
+        mean = hc @ self.W_center
+        mean += o[nh + k * N_OUT:]
         cov = zs.T @ (self.M @ zs)
         cov += self.noise
-        return z[k], cov
+        return mean, cov
 
 
 def _stack_members(members: Sequence[Method]) -> Optional[_Stack]:
@@ -569,17 +569,18 @@ class Ensemble(Method):
         One state takes a fast path (one stacked forward pass, the K × 3 spread, no batch
         bookkeeping: the single-state P-time of serving).
         """
+        one = self._one
+        if one is not None and one.key[0] is self.noise_cov and one.key[1] is self.var_scale:
+            x = np.asarray(s, dtype=float)
+            if x.shape == (4,):
+                return one(x)
         self._build_stacks()
         st = self._stack if self.center is None else self._stack_c
         if st is not None and self.noise_cov is not None:
             x = np.asarray(s, dtype=float)
             if x.shape == (4,) and self._one_ok:
-                one = self._one
-                if one is None or one.key[0] is not self.noise_cov or one.key[1] is not (
-                    self.var_scale
-                ):
-                    one = self._one = _OneState(st, self.k, self.noise_cov, self.var_scale)
-                return one(x)
+                self._one = _OneState(st, self.k, self.noise_cov, self.var_scale)
+                return self._one(x)
             if x.shape == (4,):
                 z = st(x.reshape(1, 4)).reshape(-1, N_OUT)
                 zm = z[: self.k]
