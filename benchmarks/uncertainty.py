@@ -13,10 +13,17 @@ Benchmark: how far the predictive uncertainty can be trusted, and what it costs.
    published, the window coverage of its covariance (its own recent errors).
 3. **P-time with uncertainty**: median wall time of one single-state ``predict_dist`` of a K = 5
    ``per-ddpg`` ensemble, against ``predict`` of one member, in the same run.
+4. **The turning circle, error against spread** (``turning``): each of ``--methods`` trained as
+   ``ship-ident train`` does on the Mariner 20°/20° zigzag with Nlv2, then, on its validation part
+   and on the 30° turning circle: the one-step RMSE against the measured and against the
+   noiseless next state, the mean predicted std (its noise and epistemic parts for an ensemble),
+   the 95 % coverage and the variance scale that would make that coverage 0.95, all in the
+   model's MaxAbs units: whether a wider spread out of the data is the model's error or not.
 
     .venv/bin/python benchmarks/uncertainty.py --budget-s 60            # ~15 min on 2 shared cores
     .venv/bin/python benchmarks/uncertainty.py --only ptime online       # ~1 min
     .venv/bin/python benchmarks/uncertainty.py --only online-agent       # ~2 min
+    .venv/bin/python benchmarks/uncertainty.py --only turning --methods rls per-ddpg  # ~8 min
 """
 
 import argparse
@@ -220,6 +227,59 @@ def ptime(args):
     print(f'  load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores')
 
 
+def turning(args):
+    from ship_ident.learning.uncertainty import Ensemble, z_value
+    from ship_ident.maneuvers import simulate
+    from ship_ident.reproduction import DURATION_S
+    from ship_ident.reproduction_uncertainty import TRAIN_FRACTION, train_model
+    from ship_ident.uncertainty_eval import one_step_dist
+
+    z95 = z_value(0.95)
+    n = int(round(DURATION_S * 10.0))
+
+    def run(maneuver, angle, noise):  # as reproduction.Context.mariner: the paper's 7000 samples
+        return simulate(
+            ship='mariner',
+            maneuver=maneuver,
+            angle_deg=angle,
+            rate_hz=10.0,
+            duration_s=DURATION_S,
+            noise=noise,
+            seed=args.seed,
+        ).slice(0, n)
+
+    zz, tc = run('zigzag', 20.0, 'nlv2'), run('turning', 30.0, 'nlv2')
+    truth = {'val': run('zigzag', 20.0, 'none'), 'turning': run('turning', 30.0, 'none')}
+    for method in args.methods:
+        m, _ = train_model([zz], method, TRAIN_FRACTION, budget_s=args.budget_s, seed=args.seed)
+        scale = np.asarray(m.scaler.scale, dtype=float)[:3]  # the units of the tables
+        print(f'{method} (seed {args.seed}), MaxAbs units, u / v / r:')
+        std = {}
+        for name, tr, ff in (('val', zz, TRAIN_FRACTION), ('turning', tc, 0.0)):
+            d = one_step_dist(m, tr, ff)
+            sd = np.sqrt(np.diagonal(d['cov'], axis1=-2, axis2=-1)) / scale
+            e = (d['next'] - d['mean']) / scale
+            e0 = (truth[name].states()[d['index'] + 1, :3] - d['mean']) / scale
+            zs = np.abs(e) / sd
+            std[name] = sd.mean(axis=0)
+            rows = {
+                'RMSE, measured': np.sqrt(np.mean(e**2, axis=0)),
+                'RMSE, noiseless': np.sqrt(np.mean(e0**2, axis=0)),
+                'mean std': std[name],
+                'coverage 95 %': np.mean(zs <= z95, axis=0),
+                'scale to 0.95': (np.quantile(zs, 0.95, axis=0) / z95) ** 2,
+            }
+            if isinstance(m, Ensemble):
+                Z = m.member_predictions(tr.states()[d['index']])  # (K, N, 3)
+                vs = 1.0 if m.var_scale is None else m.var_scale
+                rows['epistemic std'] = np.mean(np.sqrt(Z.var(axis=0, ddof=1) * vs), 0) / scale
+                rows['noise std'] = np.sqrt(np.diag(m.noise_covariance())) / scale
+            for k, v in rows.items():
+                print(f'  {name:8s} {k:16s} ' + ' / '.join(f'{x:.4f}' for x in v))
+        r = std['turning'] / std['val']
+        print('  mean std, turning / val: ' + ' / '.join(f'{x:.2f}' for x in r))
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--out', default=os.path.join(REPO, 'results', 'uncertainty'))
@@ -241,7 +301,7 @@ def main():
         '--only',
         nargs='+',
         default=['table', 'online', 'online-agent', 'ptime'],
-        choices=('table', 'online', 'online-agent', 'ptime'),
+        choices=('table', 'online', 'online-agent', 'ptime', 'turning'),
     )
     args = ap.parse_args()
     import torch
@@ -249,9 +309,13 @@ def main():
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     for part in args.only:
-        {'table': table, 'online': online, 'online-agent': online_agent, 'ptime': ptime}[part](
-            args
-        )
+        {
+            'table': table,
+            'online': online,
+            'online-agent': online_agent,
+            'ptime': ptime,
+            'turning': turning,
+        }[part](args)
     print(f'finished in {time.perf_counter() - t0:.0f} s')
 
 
