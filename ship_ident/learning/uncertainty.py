@@ -41,7 +41,8 @@ its own recent one-step errors (each judged before its outcome was known), and e
 % coverage and mean predicted std are kept over the diagnostics window.
 
 Serving stays torch-free: an ensemble of ``per-ddpg`` or ``mlp`` members predicts with one stacked
-NumPy forward pass of all K networks (``(K, in, out)`` weights, one matmul per layer).
+NumPy forward pass of all K networks (``(K, in, out)`` weights, one matmul per layer); one state of
+a ``per-ddpg`` ensemble with its center takes one fused pass (:class:`_OneState`).
 """
 
 from __future__ import annotations
