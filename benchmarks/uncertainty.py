@@ -228,38 +228,28 @@ def ptime(args):
 
 
 def turning(args):
+    from ship_ident import reproduction as rp
     from ship_ident.learning.uncertainty import Ensemble, z_value
-    from ship_ident.maneuvers import simulate
-    from ship_ident.reproduction import DURATION_S
     from ship_ident.reproduction_uncertainty import TRAIN_FRACTION, train_model
-    from ship_ident.uncertainty_eval import one_step_dist
+    from ship_ident.uncertainty_eval import ensemble_split, one_step_dist
 
     z95 = z_value(0.95)
-    n = int(round(DURATION_S * 10.0))
-
-    def run(maneuver, angle, noise):  # as reproduction.Context.mariner: the paper's 7000 samples
-        return simulate(
-            ship='mariner',
-            maneuver=maneuver,
-            angle_deg=angle,
-            rate_hz=10.0,
-            duration_s=DURATION_S,
-            noise=noise,
-            seed=args.seed,
-        ).slice(0, n)
-
-    zz, tc = run('zigzag', 20.0, 'nlv2'), run('turning', 30.0, 'nlv2')
-    truth = {'val': run('zigzag', 20.0, 'none'), 'turning': run('turning', 30.0, 'none')}
+    ctx = rp.Context(budget_s=args.budget_s, out=args.out, seed=args.seed, save_models=False)
+    zz = ctx.mariner('zigzag', 20.0, noise='nlv2')  # the uncertainty table's two Mariner cases
+    cases = (
+        ('val', zz, ctx.mariner('zigzag', 20.0), TRAIN_FRACTION),
+        ('turning', ctx.mariner('turning', 30.0, noise='nlv2'), ctx.mariner('turning', 30.0), 0.0),
+    )
     for method in args.methods:
         m, _ = train_model([zz], method, TRAIN_FRACTION, budget_s=args.budget_s, seed=args.seed)
         scale = np.asarray(m.scaler.scale, dtype=float)[:3]  # the units of the tables
         print(f'{method} (seed {args.seed}), MaxAbs units, u / v / r:')
         std = {}
-        for name, tr, ff in (('val', zz, TRAIN_FRACTION), ('turning', tc, 0.0)):
+        for name, tr, truth, ff in cases:
             d = one_step_dist(m, tr, ff)
             sd = np.sqrt(np.diagonal(d['cov'], axis1=-2, axis2=-1)) / scale
             e = (d['next'] - d['mean']) / scale
-            e0 = (truth[name].states()[d['index'] + 1, :3] - d['mean']) / scale
+            e0 = (truth.states()[d['index'] + 1, :3] - d['mean']) / scale
             zs = np.abs(e) / sd
             std[name] = sd.mean(axis=0)
             rows = {
@@ -270,10 +260,10 @@ def turning(args):
                 'scale to 0.95': (np.quantile(zs, 0.95, axis=0) / z95) ** 2,
             }
             if isinstance(m, Ensemble):
-                Z = m.member_predictions(tr.states()[d['index']])  # (K, N, 3)
-                vs = 1.0 if m.var_scale is None else m.var_scale
-                rows['epistemic std'] = np.mean(np.sqrt(Z.var(axis=0, ddof=1) * vs), 0) / scale
-                rows['noise std'] = np.sqrt(np.diag(m.noise_covariance())) / scale
+                split = ensemble_split(m, d['cov'], scale)
+                for key, label in (('mean_epistemic_std', 'epistemic std'),
+                                   ('mean_noise_std', 'noise std')):
+                    rows[label] = [split[key][c] for c in 'uvr']
             for k, v in rows.items():
                 print(f'  {name:8s} {k:16s} ' + ' / '.join(f'{x:.4f}' for x in v))
         r = std['turning'] / std['val']

@@ -203,12 +203,14 @@ class _OneState:
     @staticmethod
     def fits(st: Optional[_Stack], k: int) -> bool:
         """Whether a stack with a center can take this path."""
-        if st is None or k < 2 or not st.float32_weights or st.mul is not None:
-            return False
-        if st.head not in (None, 'linear') or not st.residual:
-            return False
-        f = base_features(np.array([2.0, 3.0, 5.0, 7.0]))
-        return bool(np.all(f[:4] == [2.0, 3.0, 5.0, 7.0]) and f[-1] == 1.0)
+        return (
+            st is not None
+            and k >= 2
+            and st.float32_weights
+            and st.mul is None
+            and st.head in (None, 'linear')
+            and st.residual
+        )
 
     def __call__(self, x: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
         k, h = self.k, self.h
@@ -567,42 +569,27 @@ class Ensemble(Method):
         """
         Predict as :meth:`Method.predict_dist`.
 
-        One state takes a fast path (one stacked forward pass, the K × 3 spread, no batch
-        bookkeeping: the single-state P-time of serving).
+        One state of a ``per-ddpg`` ensemble with its center takes one fused pass
+        (:class:`_OneState`: the single-state P-time of serving); anything else the batch path.
         """
-        one = self._one
-        if one is not None and one.key[0] is self.noise_cov and one.key[1] is self.var_scale:
-            x = np.asarray(s, dtype=float)
-            if x.shape == (4,):
+        x = np.asarray(s, dtype=float)
+        if x.shape == (4,):
+            one = self._one_state()
+            if one is not None:
                 return one(x)
-        self._build_stacks()
-        st = self._stack if self.center is None else self._stack_c
-        if st is not None and self.noise_cov is not None:
-            x = np.asarray(s, dtype=float)
-            if x.shape == (4,) and self._one_ok:
-                self._one = _OneState(st, self.k, self.noise_cov, self.var_scale)
-                return self._one(x)
-            if x.shape == (4,):
-                z = st(x.reshape(1, 4)).reshape(-1, N_OUT)
-                zm = z[: self.k]
-                mean = zm.sum(axis=0)
-                mean *= 1.0 / self.k
-                cov = self.noise_cov.copy()
-                if self.k > 1:
-                    D = zm - mean
-                    cov += (D.T @ D) * (1.0 / (self.k - 1))
-                if self.center is not None:
-                    mean = z[self.k].copy()
-                vs = self.var_scale
-                if vs is not None:
-                    if self._vs_cache is None or self._vs_cache[0] is not vs:
-                        d = np.sqrt(vs)
-                        self._vs_cache = (vs, np.outer(d, d))
-                    cov *= self._vs_cache[1]
-                return mean, cov
         return super().predict_dist(s)
 
-    _vs_cache = None
+    def _one_state(self) -> Optional[_OneState]:
+        """Return the fused single-state pass for the current noise part and scale, or None."""
+        one = self._one
+        if one is not None and one.key[0] is self.noise_cov and one.key[1] is self.var_scale:
+            return one
+        self._build_stacks()
+        if not self._one_ok or self.noise_cov is None:
+            return None
+        self._one = _OneState(self._stack_c, self.k, self.noise_cov, self.var_scale)
+        return self._one
+
     _one: Optional[_OneState] = None
     _one_ok = False
 
