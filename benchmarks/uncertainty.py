@@ -19,11 +19,17 @@ Benchmark: how far the predictive uncertainty can be trusted, and what it costs.
    noiseless next state, the mean predicted std (its noise and epistemic parts for an ensemble),
    the 95 % coverage and the variance scale that would make that coverage 0.95, all in the
    model's MaxAbs units: whether a wider spread out of the data is the model's error or not.
+5. **Over several trainings** (``--only table --seeds S1 S2 ...``, or ``--only seeds-summary
+   --runs DIR ...`` over table runs made apart): the median [min, max] of every cell, and in how
+   many runs each coverage cell met its target. One 60 s training of an ensemble differs from the
+   next by a few hundredths in coverage (docs/uncertainty.md): a single run is one draw.
 
     .venv/bin/python benchmarks/uncertainty.py --budget-s 60            # ~15 min on 2 shared cores
     .venv/bin/python benchmarks/uncertainty.py --only ptime online       # ~1 min
     .venv/bin/python benchmarks/uncertainty.py --only online-agent       # ~2 min
     .venv/bin/python benchmarks/uncertainty.py --only turning --methods rls per-ddpg  # ~8 min
+    .venv/bin/python benchmarks/uncertainty.py --only table --methods rls per-ddpg --seeds 0 1
+    .venv/bin/python benchmarks/uncertainty.py --only seeds-summary --runs OUT1 OUT2 --out OUT
 """
 
 import argparse
@@ -39,24 +45,35 @@ sys.path.insert(0, REPO)
 
 
 def table(args):
+    """The coverage table at ``--seed``, or at each of ``--seeds`` (then their summary)."""
+    if not args.seeds:
+        return _table_one(args, args.seed, args.out)
+    outs = []
+    for seed in args.seeds:
+        outs.append(os.path.join(args.out, f'seed{seed}'))
+        _table_one(args, seed, outs[-1])
+    summarize(outs, args.out)
+
+
+def _table_one(args, seed, out):
     from ship_ident import reproduction as rp
     from ship_ident.reproduction_uncertainty import reliability_figure, table_uncertainty
 
     ctx = rp.Context(
         budget_s=args.budget_s,
-        out=args.out,
-        seed=args.seed,
+        out=out,
+        seed=seed,
         save_models=False,
         log=lambda s: print(s, flush=True),
     )
-    os.makedirs(args.out, exist_ok=True)
+    os.makedirs(out, exist_ok=True)
     t = table_uncertainty(ctx, runs=args.methods)
     text = rp.format_table(t)
     print('\n' + text + '\n', flush=True)
-    fig = reliability_figure(ctx, os.path.join(args.out, 'fig_reliability.png'))
-    with open(os.path.join(args.out, 'uncertainty_table.md'), 'w') as f:
+    fig = reliability_figure(ctx, os.path.join(out, 'fig_reliability.png'))
+    with open(os.path.join(out, 'uncertainty_table.md'), 'w') as f:
         f.write('```\n' + text + '\n```\n')
-    with open(os.path.join(args.out, 'uncertainty_results.json'), 'w') as f:
+    with open(os.path.join(out, 'uncertainty_results.json'), 'w') as f:
         json.dump(
             rp._clean(
                 {
@@ -69,9 +86,64 @@ def table(args):
             indent=1,
         )
     print(
-        f'wrote {args.out}/uncertainty_table.md, uncertainty_results.json'
+        f'wrote {out}/uncertainty_table.md, uncertainty_results.json'
         + (f', {fig}' if fig else '')
     )
+
+
+#: the coverage columns of the table, and the band the issue asks of them
+COVERAGE_COLUMNS = ('Cov u', 'Cov v', 'Cov r', 'FR cov')
+TARGET_BAND = (0.90, 0.98)
+
+
+def summarize(dirs, out):
+    """
+    Print and write the median [min, max] of every cell over the runs in ``dirs``.
+
+    Each of ``dirs`` holds the ``uncertainty_results.json`` of one ``--only table`` run (one seed:
+    the Mariner data's noise, the members' seeds and resamples, the bootstrap draws). A coverage
+    cell also says in how many runs it lay in [0.90, 0.98] (the free-run band: >= 0.85).
+    """
+    from ship_ident import reproduction as rp
+
+    tables = []
+    for d in dirs:
+        with open(os.path.join(d, 'uncertainty_results.json')) as f:
+            tables.append(json.load(f)['table'])
+    cols = tables[0]['columns']
+    keys = [tuple(r[:2]) for r in tables[0]['rows']]
+    rows = []
+    for key in keys:
+        vals = [next((r for r in t['rows'] if tuple(r[:2]) == key), None) for t in tables]
+        row = list(key)
+        for i, c in enumerate(cols[2:], 2):
+            v = np.array([float(r[i]) for r in vals if r is not None and r[i] is not None])
+            if v.size == 0:
+                row.append(None)
+                continue
+            cell = f'{np.median(v):.3g} [{v.min():.3g}, {v.max():.3g}]'
+            if c in COVERAGE_COLUMNS:
+                lo, hi = (0.85, 1.0) if c == 'FR cov' else TARGET_BAND
+                cell += f' {int(np.sum((v >= lo) & (v <= hi)))}/{v.size}'
+            row.append(cell)
+        rows.append(row)
+    t = {
+        'title': f'Prediction uncertainty over {len(dirs)} runs: median [min, max]; coverage '
+        'cells: runs in [0.90, 0.98] (FR cov: >= 0.85)',
+        'columns': cols,
+        'rows': rows,
+        'notes': [f'runs: {", ".join(dirs)}'],
+    }
+    text = rp.format_table(t)
+    print('\n' + text + '\n', flush=True)
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, 'uncertainty_seeds.md'), 'w') as f:
+        f.write('```\n' + text + '\n```\n')
+    print(f'wrote {out}/uncertainty_seeds.md')
+
+
+def seeds_summary(args):
+    summarize(args.runs, args.out)
 
 
 def _noisy_stream(args):
@@ -283,6 +355,15 @@ def main():
         help='runs; METHOD:K trains an ensemble of K (per-ddpg:1: one model, full budget)',
     )
     ap.add_argument('--seed', type=int, default=0)
+    ap.add_argument(
+        '--seeds',
+        type=int,
+        nargs='+',
+        help='table: one run per seed (under OUT/seed<S>), then their median [min, max]',
+    )
+    ap.add_argument(
+        '--runs', nargs='+', default=[], help='seeds-summary: the OUT folders of table runs'
+    )
     ap.add_argument('--online-s', type=float, default=600.0)
     ap.add_argument(
         '--online-speed', type=float, default=5.0, help='online-agent: stream x real time'
@@ -291,7 +372,7 @@ def main():
         '--only',
         nargs='+',
         default=['table', 'online', 'online-agent', 'ptime'],
-        choices=('table', 'online', 'online-agent', 'ptime', 'turning'),
+        choices=('table', 'online', 'online-agent', 'ptime', 'turning', 'seeds-summary'),
     )
     args = ap.parse_args()
     import torch
@@ -305,6 +386,7 @@ def main():
             'online-agent': online_agent,
             'ptime': ptime,
             'turning': turning,
+            'seeds-summary': seeds_summary,
         }[part](args)
     print(f'finished in {time.perf_counter() - t0:.0f} s')
 
