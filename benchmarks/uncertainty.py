@@ -45,7 +45,7 @@ sys.path.insert(0, REPO)
 
 
 def table(args):
-    """The coverage table at ``--seed``, or at each of ``--seeds`` (then their summary)."""
+    """Run the coverage table at ``--seed``, or at each of ``--seeds`` (then their summary)."""
     if not args.seeds:
         return _table_one(args, args.seed, args.out)
     outs = []
