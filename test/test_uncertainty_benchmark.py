@@ -1,0 +1,43 @@
+"""``benchmarks/uncertainty.py --seeds``: the summary of several table runs."""
+
+import importlib.util
+import json
+import os
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def _bench():
+    path = os.path.join(os.path.dirname(HERE), 'benchmarks', 'uncertainty.py')
+    spec = importlib.util.spec_from_file_location('bench_uncertainty', path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _run(tmp_path, name, rows):
+    cols = ['Case', 'Method', 'Cov u', 'NLL', 'FR cov']
+    d = tmp_path / name
+    d.mkdir()
+    table = {'title': 'T', 'columns': cols, 'rows': rows}
+    (d / 'uncertainty_results.json').write_text(json.dumps({'table': table}))
+    return str(d)
+
+
+def test_summary_gives_median_range_and_runs_in_band(tmp_path, capsys):
+    runs = [
+        _run(tmp_path, 's0', [['kv', 'rls', 0.95, -18.0, 0.90], ['kv', 'm', 0.99, 1, 0.5]]),
+        _run(tmp_path, 's1', [['kv', 'rls', 0.97, -17.0, 0.80], ['kv', 'm', None, 2, 0.6]]),
+        _run(tmp_path, 's2', [['kv', 'rls', 0.85, -19.0, 0.86]]),  # a method missing
+    ]
+    _bench().summarize(runs, str(tmp_path / 'out'))
+    text = (tmp_path / 'out' / 'uncertainty_seeds.md').read_text()
+    rows = {tuple(c.strip() for c in line.split('|')[1:3]): line for line in text.splitlines()}
+    rls = [c.strip() for c in rows[('kv', 'rls')].split('|')[3:6]]
+    assert rls[0] == '0.95 [0.85, 0.97] 2/3'  # coverage: in [0.90, 0.98] at two runs of three
+    assert rls[1] == '-18 [-19, -17]'  # not a coverage: no count
+    assert rls[2] == '0.86 [0.8, 0.9] 2/3'  # the free-run band: >= 0.85
+    m = [c.strip() for c in rows[('kv', 'm')].split('|')[3:6]]
+    assert m[0] == '0.99 [0.99, 0.99] 0/1'  # the run without a value is left out
+    assert m[2] == '0.55 [0.5, 0.6] 0/2'
+    assert 'over 3 runs' in capsys.readouterr().out
