@@ -512,7 +512,9 @@ def fit_rollout_scale(
     transfers worse to a longer run) and the factor ``c_d >= 1`` of each DOF's
     noise draws is found by bisection in log space (the same random draws at every step of the
     bisection) so that the share of time steps inside the 95 % band is ``level``; a DOF already
-    covered keeps 1. Returns the record (``rollout_scale``, ``rollout_raw_coverage``,
+    covered keeps 1. The DOFs are coupled (wider draws of v spread the runs' r too), so the search
+    is :func:`search_rollout_scale`, which keeps only factors it has seen cover every DOF that
+    needs it. Returns the record (``rollout_scale``, ``rollout_raw_coverage``,
     ``rollout_coverage``, ``rollout_n_steps``, ``rollout_rule``) or None without a free run to fit
     on (sequence models, too little data).
     """
@@ -534,26 +536,86 @@ def fit_rollout_scale(
         return tot / w, w
 
     raw, n_steps = cover(np.ones(3))
-    c, final = np.ones(3), raw
-    todo = raw < level
-    if np.any(todo):
-        lo, hi = np.ones(3), np.full(3, float(max_scale))
-        c = np.where(todo, np.sqrt(lo * hi), 1.0)
-        for _ in range(iterations):
-            cov, _ = cover(c)
-            lo = np.where(todo & (cov < level), c, lo)
-            hi = np.where(todo & (cov >= level), c, hi)
-            c = np.where(todo, np.sqrt(lo * hi), 1.0)
-        c = np.where(todo, hi, 1.0)  # the smallest factor seen to cover
-        final, _ = cover(c)
+    c, final = search_rollout_scale(lambda c: cover(c)[0], raw, level, max_scale, iterations)
     return {
         'rollout_scale': [float(v) for v in c],
         'rollout_rule': f'bisection of the sampled free-run band to {level:.0%} coverage on the '
-        f'held-out part, runs from {", ".join(f"{f:g}" for f in starts)} of it',
+        f'held-out part, runs from {", ".join(f"{f:g}" for f in starts)} of it: one factor for '
+        'the DOFs short of it, then each DOF\'s own, every DOF kept covered',
         'rollout_raw_coverage': [float(v) for v in raw],
         'rollout_coverage': [float(v) for v in final],
         'rollout_n_steps': int(n_steps),
     }
+
+
+#: the bisection of :func:`search_rollout_scale` stops when the factor is known to this (log)
+_LOG_TOL = 0.01
+
+
+def search_rollout_scale(cover, raw, level: float, max_scale: float, iterations: int):
+    """
+    Return the per-DOF factors ``c >= 1`` and their coverage, for ``cover(c) -> coverage (3,)``.
+
+    The DOFs short of ``level`` in ``raw`` (the coverage at ``c = 1``) need a factor. Widening the
+    draws of one DOF widens the band of the others too (v and r are coupled through the
+    dynamics), so one DOF's coverage depends on every factor, and a bisection of each DOF on its
+    own (what this did before 2026-12-25) could keep a factor that covered only beside another
+    DOF's wider one: on KVLCC2 the factors it returned covered r 0.53-0.94 of the held-out part
+    it was fitted on. Here, in log space and with the same draws at every step (``cover`` is
+    deterministic):
+
+    1. one common factor ``s`` for the DOFs that need one, bisected in ``[1, max_scale]`` to the
+       smallest seen at which *all* of them cover ``level`` (``max_scale`` if none does);
+    2. then each of those DOFs in turn, its factor bisected in ``[1, s]`` with the others held,
+       keeping only values at which all of them still cover.
+
+    Every factor kept was seen to cover, so the returned coverage is at least ``level`` on every
+    DOF that needed a factor (unless even ``max_scale`` did not reach it). At most ``iterations``
+    bisection steps per stage, fewer once the factor is known to 1 % (``_LOG_TOL``).
+    """
+    raw = np.asarray(raw, dtype=float)
+    todo = raw < level
+    if not np.any(todo):
+        return np.ones(3), raw
+
+    def ok(cov):
+        return bool(np.all(cov[todo] >= level))
+
+    def with_factor(s):
+        return np.where(todo, s, 1.0)
+
+    # 1. one common factor
+    c_hi = with_factor(float(max_scale))
+    cov_hi = cover(c_hi)
+    if ok(cov_hi):
+        lo, hi = 0.0, math.log(float(max_scale))
+        for _ in range(iterations):
+            if hi - lo < _LOG_TOL:
+                break
+            mid = 0.5 * (lo + hi)
+            cov = cover(with_factor(math.exp(mid)))
+            if ok(cov):
+                hi, c_hi, cov_hi = mid, with_factor(math.exp(mid)), cov
+            else:
+                lo = mid
+    else:
+        return c_hi, cov_hi
+    # 2. each DOF's own, the others held
+    c, final = c_hi.copy(), cov_hi
+    for d in np.flatnonzero(todo):
+        lo, hi = 0.0, math.log(c[d])
+        for _ in range(iterations):
+            if hi - lo < _LOG_TOL:
+                break
+            mid = 0.5 * (lo + hi)
+            trial = c.copy()
+            trial[d] = math.exp(mid)
+            cov = cover(trial)
+            if ok(cov):
+                hi, c, final = mid, trial, cov
+            else:
+                lo = mid
+    return c, final
 
 
 def uncertainty_summary(

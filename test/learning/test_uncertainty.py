@@ -396,11 +396,55 @@ def test_rollout_scale_keeps_a_correct_band_and_widens_a_biased_one():
     np.testing.assert_array_equal(biased.rollout_scale, c)
     assert np.all(c >= 1.0) and np.max(c) > 1.5, rec
     assert min(rec['rollout_coverage']) >= 0.93, rec
+    for raw_d, fin_d in zip(rec['rollout_raw_coverage'], rec['rollout_coverage']):
+        assert raw_d >= 0.95 or fin_d >= 0.95, rec  # a DOF that needed a factor got enough
     widened = free_run_summary(biased, [fresh], n_samples=60)['coverage_95']['mean']
     biased.rollout_scale = None
     raw = free_run_summary(biased, [fresh], n_samples=60)['coverage_95']['mean']
     assert raw < 0.3 and widened >= 0.75, (raw, widened, rec)
 
+
+
+def test_rollout_scale_search_keeps_every_dof_covered_when_they_are_coupled():
+    """
+    ``search_rollout_scale`` on a coverage whose DOFs depend on each other's factors.
+
+    v's and r's coverage grow with both factors (as wider draws of v spread the runs' r). A
+    bisection of each DOF on its own keeps factors that covered only beside the other's wider
+    one (on this coverage it returned [1, 1.001, 10], r covered 0.52); the search must return
+    factors at which every DOF that needed one covers, leave a covered DOF at 1, and stop at
+    ``max_scale`` when nothing reaches the level.
+    """
+    from ship_ident.uncertainty_eval import search_rollout_scale
+
+    calls = []
+
+    def cover(c):
+        calls.append(np.array(c, dtype=float))
+        lc = np.log(np.asarray(c, dtype=float))
+        return np.clip(
+            np.array([0.99, 0.60 + 0.10 * lc[1] + 0.30 * lc[2], 0.40 + 0.40 * lc[1] + 0.05 * lc[2]]),
+            0.0,
+            1.0,
+        )
+
+    raw = cover(np.ones(3))
+    c, cov = search_rollout_scale(cover, raw, 0.95, 100.0, 12)
+    assert c[0] == 1.0 and np.all(c >= 1.0)
+    np.testing.assert_array_equal(cov, cover(c))
+    assert np.all(cov[1:] >= 0.95), (c, cov)
+    # not wider than it needs: 5 % less of the last DOF's factor no longer covers
+    assert np.any(cover(c * np.array([1.0, 1.0, 0.95]))[1:] < 0.95)
+    assert all(np.all(k >= 1.0) and np.all(k <= 100.0) for k in calls)
+    # coupled indeed: v's factor alone covers r
+    assert cover(np.array([1.0, np.exp(0.55 / 0.40), 1.0]))[2] >= 0.95
+    # nothing reaches the level: max_scale, said by its coverage
+    c, cov = search_rollout_scale(lambda c: np.array([0.99, 0.5, 0.5]), raw, 0.95, 100.0, 12)
+    np.testing.assert_array_equal(c, [1.0, 100.0, 100.0])
+    assert np.all(cov[1:] < 0.95)
+    # nothing needs a factor
+    c, cov = search_rollout_scale(cover, np.array([0.96, 0.97, 0.99]), 0.95, 100.0, 12)
+    np.testing.assert_array_equal(c, np.ones(3))
 
 def test_noise_draws_of_a_run_are_ar1_with_the_one_step_variance(mlp_ensemble):
     """An ensemble run's standard-normal draws: unit variance, lag-1 autocorrelation rho."""
