@@ -707,6 +707,7 @@ __all__ = [
     'sample_free_run',
     'band_coverage',
     'fit_rollout_scale',
+    'search_rollout_scale',
     'fit_noise_persistence',
     'free_run_summary',
     'ensemble_split',
