@@ -404,7 +404,6 @@ def test_rollout_scale_keeps_a_correct_band_and_widens_a_biased_one():
     assert raw < 0.3 and widened >= 0.75, (raw, widened, rec)
 
 
-
 def test_rollout_scale_search_keeps_every_dof_covered_when_they_are_coupled():
     """
     ``search_rollout_scale`` on a coverage whose DOFs depend on each other's factors.
@@ -422,11 +421,9 @@ def test_rollout_scale_search_keeps_every_dof_covered_when_they_are_coupled():
     def cover(c):
         calls.append(np.array(c, dtype=float))
         lc = np.log(np.asarray(c, dtype=float))
-        return np.clip(
-            np.array([0.99, 0.60 + 0.10 * lc[1] + 0.30 * lc[2], 0.40 + 0.40 * lc[1] + 0.05 * lc[2]]),
-            0.0,
-            1.0,
-        )
+        v = 0.60 + 0.10 * lc[1] + 0.30 * lc[2]
+        r = 0.40 + 0.40 * lc[1] + 0.05 * lc[2]
+        return np.clip(np.array([0.99, v, r]), 0.0, 1.0)
 
     raw = cover(np.ones(3))
     c, cov = search_rollout_scale(cover, raw, 0.95, 100.0, 12)
@@ -445,6 +442,7 @@ def test_rollout_scale_search_keeps_every_dof_covered_when_they_are_coupled():
     # nothing needs a factor
     c, cov = search_rollout_scale(cover, np.array([0.96, 0.97, 0.99]), 0.95, 100.0, 12)
     np.testing.assert_array_equal(c, np.ones(3))
+
 
 def test_noise_draws_of_a_run_are_ar1_with_the_one_step_variance(mlp_ensemble):
     """An ensemble run's standard-normal draws: unit variance, lag-1 autocorrelation rho."""
