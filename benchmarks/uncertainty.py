@@ -68,11 +68,8 @@ def _table_one(args, seed, out):
     )
     os.makedirs(out, exist_ok=True)
     t = table_uncertainty(ctx, runs=args.methods)
-    text = rp.format_table(t)
-    print('\n' + text + '\n', flush=True)
+    _print_and_write(t, os.path.join(out, 'uncertainty_table.md'))
     fig = reliability_figure(ctx, os.path.join(out, 'fig_reliability.png'))
-    with open(os.path.join(out, 'uncertainty_table.md'), 'w') as f:
-        f.write('```\n' + text + '\n```\n')
     with open(os.path.join(out, 'uncertainty_results.json'), 'w') as f:
         json.dump(
             rp._clean(
@@ -96,6 +93,16 @@ COVERAGE_COLUMNS = ('Cov u', 'Cov v', 'Cov r', 'FR cov')
 TARGET_BAND = (0.90, 0.98)
 
 
+def _print_and_write(t: dict, path: str) -> None:
+    """Print table ``t`` and write it to the Markdown file ``path`` (atomically)."""
+    from ship_ident import reproduction as rp
+    from ship_ident.data import atomic_write_bytes
+
+    text = rp.format_table(t)
+    print('\n' + text + '\n', flush=True)
+    atomic_write_bytes(path, ('```\n' + text + '\n```\n').encode())
+
+
 def summarize(dirs, out):
     """
     Print and write the median [min, max] of every cell over the runs in ``dirs``.
@@ -104,14 +111,15 @@ def summarize(dirs, out):
     the Mariner data's noise, the members' seeds and resamples, the bootstrap draws). A coverage
     cell also says in how many runs it lay in [0.90, 0.98] (the free-run band: >= 0.85).
     """
-    from ship_ident import reproduction as rp
+    from ship_ident.reproduction_grid import _merge_order
 
     tables = []
     for d in dirs:
         with open(os.path.join(d, 'uncertainty_results.json')) as f:
             tables.append(json.load(f)['table'])
     cols = tables[0]['columns']
-    keys = [tuple(r[:2]) for r in tables[0]['rows']]
+    # every (case, method) of any run, in the runs' order
+    keys = _merge_order([[tuple(r[:2]) for r in t['rows']] for t in tables])
     rows = []
     for key in keys:
         vals = [next((r for r in t['rows'] if tuple(r[:2]) == key), None) for t in tables]
@@ -134,11 +142,7 @@ def summarize(dirs, out):
         'rows': rows,
         'notes': [f'runs: {", ".join(dirs)}'],
     }
-    text = rp.format_table(t)
-    print('\n' + text + '\n', flush=True)
-    os.makedirs(out, exist_ok=True)
-    with open(os.path.join(out, 'uncertainty_seeds.md'), 'w') as f:
-        f.write('```\n' + text + '\n```\n')
+    _print_and_write(t, os.path.join(out, 'uncertainty_seeds.md'))
     print(f'wrote {out}/uncertainty_seeds.md')
 
 

@@ -578,44 +578,33 @@ def search_rollout_scale(cover, raw, level: float, max_scale: float, iterations:
     if not np.any(todo):
         return np.ones(3), raw
 
-    def ok(cov):
-        return bool(np.all(cov[todo] >= level))
-
-    def with_factor(s):
-        return np.where(todo, s, 1.0)
+    def smallest(make, hi: float, best):
+        # the smallest factor (log in [0, hi]) whose trial make(f) covers every DOF in todo;
+        # best: (factors, coverage) already seen to cover at log hi
+        lo = 0.0
+        for _ in range(iterations):
+            if hi - lo < _LOG_TOL:
+                break
+            mid = 0.5 * (lo + hi)
+            trial = make(math.exp(mid))
+            cov = cover(trial)
+            if np.all(cov[todo] >= level):
+                hi, best = mid, (trial, cov)
+            else:
+                lo = mid
+        return best
 
     # 1. one common factor
-    c_hi = with_factor(float(max_scale))
-    cov_hi = cover(c_hi)
-    if ok(cov_hi):
-        lo, hi = 0.0, math.log(float(max_scale))
-        for _ in range(iterations):
-            if hi - lo < _LOG_TOL:
-                break
-            mid = 0.5 * (lo + hi)
-            cov = cover(with_factor(math.exp(mid)))
-            if ok(cov):
-                hi, c_hi, cov_hi = mid, with_factor(math.exp(mid)), cov
-            else:
-                lo = mid
-    else:
-        return c_hi, cov_hi
+    c = np.where(todo, float(max_scale), 1.0)
+    best = (c, cover(c))
+    if not np.all(best[1][todo] >= level):
+        return best
+    best = smallest(lambda f: np.where(todo, f, 1.0), math.log(float(max_scale)), best)
     # 2. each DOF's own, the others held
-    c, final = c_hi.copy(), cov_hi
     for d in np.flatnonzero(todo):
-        lo, hi = 0.0, math.log(c[d])
-        for _ in range(iterations):
-            if hi - lo < _LOG_TOL:
-                break
-            mid = 0.5 * (lo + hi)
-            trial = c.copy()
-            trial[d] = math.exp(mid)
-            cov = cover(trial)
-            if ok(cov):
-                hi, c, final = mid, trial, cov
-            else:
-                lo = mid
-    return c, final
+        base = best[0]
+        best = smallest(lambda f: np.where(np.arange(3) == d, f, base), math.log(base[d]), best)
+    return best
 
 
 def uncertainty_summary(

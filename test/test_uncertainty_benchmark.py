@@ -28,7 +28,8 @@ def test_summary_gives_median_range_and_runs_in_band(tmp_path, capsys):
     runs = [
         _run(tmp_path, 's0', [['kv', 'rls', 0.95, -18.0, 0.90], ['kv', 'm', 0.99, 1, 0.5]]),
         _run(tmp_path, 's1', [['kv', 'rls', 0.97, -17.0, 0.80], ['kv', 'm', None, 2, 0.6]]),
-        _run(tmp_path, 's2', [['kv', 'rls', 0.85, -19.0, 0.86]]),  # a method missing
+        # a method missing, and a case only this run has
+        _run(tmp_path, 's2', [['kv', 'rls', 0.85, -19.0, 0.86], ['tc', 'rls', 0.5, 3, 0.9]]),
     ]
     _bench().summarize(runs, str(tmp_path / 'out'))
     text = (tmp_path / 'out' / 'uncertainty_seeds.md').read_text()
@@ -40,4 +41,6 @@ def test_summary_gives_median_range_and_runs_in_band(tmp_path, capsys):
     m = [c.strip() for c in rows[('kv', 'm')].split('|')[3:6]]
     assert m[0] == '0.99 [0.99, 0.99] 0/1'  # the run without a value is left out
     assert m[2] == '0.55 [0.5, 0.6] 0/2'
+    tc = [c.strip() for c in rows[('tc', 'rls')].split('|')[3:6]]
+    assert tc[0] == '0.5 [0.5, 0.5] 0/1'
     assert 'over 3 runs' in capsys.readouterr().out
