@@ -108,6 +108,29 @@ def _feature_scale(scale: np.ndarray) -> np.ndarray:
     return np.prod(np.asarray(scale, dtype=float)[None, :] ** _EXP, axis=1)
 
 
+def prior_bias_covariance(A: np.ndarray, lam: float, sigma2: np.ndarray) -> np.ndarray:
+    """
+    Return the covariance of the ridge estimate's bias under its prior, per output (q, m, m).
+
+    RLS with ``P0 = p0 I`` is the posterior mean of the coefficients under the prior
+    ``theta_d ~ N(0, sigma_d^2 p0 I)`` (Ljung 1999, section 11.2; Bishop 2006, section 3.3), and
+    its posterior covariance ``sigma_d^2 (A + lam I)^-1`` (``A`` the weighted information matrix
+    ``Phi' W Phi``, ``lam = 1 / p0``) is the sum of two parts: the estimate's sampling covariance
+    ``sigma_d^2 M^-1 A M^-1`` (``M = A + lam I``), which the block bootstrap estimates robustly to
+    serially dependent errors, and the covariance of its shrinkage bias ``-lam M^-1 theta`` under
+    the prior, ``sigma_d^2 lam M^-2``. No resample shows the second: in the directions the data do
+    not determine (a cubic in a narrow speed range) every resampled fit is held near the prior's
+    mean alike, and a state outside the training range looks certain. In the determined
+    directions it is negligible (``lam / a_i^2`` against ``1 / a_i`` per eigenvalue ``a_i``).
+    ``sigma2`` (q,) the outputs' noise variances, normalised units.
+    """
+    m = A.shape[0]
+    Minv = np.linalg.inv(0.5 * (A + A.T) + lam * np.eye(m))
+    B = lam * (Minv @ Minv)
+    B = 0.5 * (B + B.T)
+    return np.asarray(sigma2, dtype=float)[:, None, None] * B[None]
+
+
 @register
 class RLS(Method):
     """Recursive least squares (forgetting factor) on cubic features, increment form."""
@@ -313,7 +336,9 @@ class RLS(Method):
         Fit :attr:`boot_cov` on the transitions of an offline ``fit``, in time order.
 
         The resampled fits are the forgetting-weighted least squares RLS solves (weights
-        ``lambda^(n-1-t)``, the prior ``P0^-1`` as ridge) in the final scale.
+        ``lambda^(n-1-t)``, the prior ``P0^-1`` as ridge) in the final scale. Their covariance is
+        the estimate's sampling part only; the prior's part, which no resample shows, is added
+        (:func:`prior_bias_covariance`).
         """
         from ship_ident.learning.block_bootstrap import BlockBootstrapError, parameter_covariance
 
@@ -334,6 +359,10 @@ class RLS(Method):
             )
         except BlockBootstrapError:
             return  # too few transitions: the independent-residual covariance
+        Phi = poly3_features(S / sc)
+        cov = cov + prior_bias_covariance(
+            (Phi * w[:, None]).T @ Phi, 1.0 / self.p0, np.diag(self.noise_covariance())
+        )
         self.boot_cov, self.boot_lengths = cov, [int(v) for v in lengths]
 
     @property

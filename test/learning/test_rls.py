@@ -134,3 +134,74 @@ def test_mariner_zigzag_stream_window_skill_within_60_s():
     )
     assert skill[60] >= 0.985
     assert min(skill.values()) >= 0.95
+
+
+def _narrow_speed_stream(n=3000, seed=0):
+    """A zigzag-like stream whose speed stays within 2 % (white noise on the increments)."""
+    rng = np.random.default_rng(seed)
+    S = np.zeros((n + 1, 4))
+    S[0, 0] = 1.0
+    for t in range(n):
+        u, v, r, _ = S[t]
+        d = 0.3 * np.sign(np.sin(2 * np.pi * t / 400.0))
+        S[t, 3] = d
+        S[t + 1, :3] = [
+            u + 0.02 * (1.0 - u) - 0.05 * r * r + 1e-4 * rng.standard_normal(),
+            v + 0.05 * (-v + 0.3 * r) + 1e-4 * rng.standard_normal(),
+            r + 0.05 * (-r + 0.2 * d) + 1e-4 * rng.standard_normal(),
+        ]
+    S[n, 3] = S[n - 1, 3]
+    return S[:-1], S[1:]
+
+
+def test_offline_covariance_keeps_the_prior_part_outside_the_training_range(monkeypatch):
+    # RLS's estimate is the posterior mean under its prior P0; the block bootstrap sees only its
+    # sampling spread. Outside the training range (a faster ship than the cubic saw: the speed
+    # terms are then held near the prior's mean by every resample alike) the parameter variance
+    # must still be the posterior's, as the online formula sigma^2 phi' P phi has it; inside it,
+    # the prior's part is negligible
+    import ship_ident.learning.rls as rls_mod
+
+    S, S_next = _narrow_speed_stream()
+    m = make_method('rls', seed=0)
+    m.fit(S, S_next)
+    sc = m.scaler.scale
+    w = m.forgetting ** np.arange(S.shape[0] - 1, -1, -1, dtype=float)
+    Phi = poly3_features(S / sc)
+    post = np.linalg.inv((Phi * w[:, None]).T @ Phi + np.eye(N_FEATURES) / m.p0)
+    sig2 = np.diag(m.noise_covariance())
+    inside = S[::50]
+    outside = inside.copy()
+    outside[:, 0] *= 1.25  # 25 % faster than any training state
+
+    def param_var(model, X):
+        phi = poly3_features(X / sc)
+        return np.einsum('ni,dij,nj->nd', phi, model.boot_cov, phi)
+
+    def posterior_var(X):
+        phi = poly3_features(X / sc)
+        return np.einsum('ni,ij,nj->n', phi, post, phi)[:, None] * sig2[None]
+
+    ratio_out = np.median(param_var(m, outside) / posterior_var(outside), axis=0)
+    assert np.all(ratio_out > 0.5) and np.all(ratio_out < 3.0), ratio_out
+    # without the prior's part the bootstrap alone is too sure there (about half) ...
+    monkeypatch.setattr(rls_mod, 'prior_bias_covariance', lambda A, lam, s2: 0.0)
+    boot_only = make_method('rls', seed=0)
+    boot_only.fit(S, S_next)
+    ratio_boot = np.median(param_var(boot_only, outside) / posterior_var(outside), axis=0)
+    assert np.all(ratio_boot < 0.45), ratio_boot
+    widened_out = np.median(param_var(m, outside) / param_var(boot_only, outside), axis=0)
+    # ... while inside the training range the prior's part adds less
+    widened_in = np.median(param_var(m, inside) / param_var(boot_only, inside), axis=0)
+    assert np.all(widened_out > 1.7) and np.all(widened_in < 1.5), (widened_out, widened_in)
+
+
+def test_prior_bias_covariance_limits():
+    from ship_ident.learning.rls import prior_bias_covariance
+
+    # no data: the prior itself, sigma^2 p0 I; well-determined directions: ~ lam / a^2
+    B = prior_bias_covariance(np.zeros((3, 3)), 1e-4, np.array([2.0, 1.0, 0.5]))
+    np.testing.assert_allclose(B[0], 2.0e4 * np.eye(3))
+    np.testing.assert_allclose(B[2], 0.5e4 * np.eye(3))
+    B = prior_bias_covariance(1e3 * np.eye(2), 1e-4, np.ones(3))
+    np.testing.assert_allclose(B[1], 1e-4 / (1e3 + 1e-4) ** 2 * np.eye(2))
