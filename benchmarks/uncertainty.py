@@ -23,6 +23,9 @@ Benchmark: how far the predictive uncertainty can be trusted, and what it costs.
    --runs DIR ...`` over table runs made apart): the median [min, max] of every cell, and in how
    many runs each coverage cell met its target. One 60 s training of an ensemble differs from the
    next by a few hundredths in coverage (docs/uncertainty.md): a single run is one draw.
+6. **Simulated bags with a low-cost GPS/IMU** (``bag-sets``): the coverage on the bag sets of
+   ``benchmarks/real_data.py`` (``make-bag``, smoothed and live-filter extraction), where the
+   test zigzags run faster than the training ones.
 
     .venv/bin/python benchmarks/uncertainty.py --budget-s 60            # ~15 min on 2 shared cores
     .venv/bin/python benchmarks/uncertainty.py --only ptime online       # ~1 min
@@ -30,6 +33,7 @@ Benchmark: how far the predictive uncertainty can be trusted, and what it costs.
     .venv/bin/python benchmarks/uncertainty.py --only turning --methods rls per-ddpg  # ~8 min
     .venv/bin/python benchmarks/uncertainty.py --only table --methods rls per-ddpg --seeds 0 1
     .venv/bin/python benchmarks/uncertainty.py --only seeds-summary --runs OUT1 OUT2 --out OUT
+    .venv/bin/python benchmarks/uncertainty.py --only bag-sets --methods rls per-ddpg  # ~15 min
 """
 
 import argparse
@@ -148,6 +152,91 @@ def summarize(dirs, out):
 
 def seeds_summary(args):
     summarize(args.runs, args.out)
+
+
+#: the columns of the bag-sets table
+BAG_COLUMNS = ['Set', 'Part', 'Method', 'Cov u', 'Cov v', 'Cov r', 'Std r', 'FR cov', 'Skill']
+
+
+def bag_rows(set_name, method, train, test, budget_s, seed):
+    """
+    Train ``method`` as ``ship-ident train`` does on ``train``; return its two rows of the table.
+
+    Trained on the first 71.4 % of every training trajectory (the table's split; its last 20 %
+    held out for the recalibration), scored on the rest of them (``val``) and on ``test``
+    (never trained on): 95 % one-step coverage per DOF, the mean predicted std of r (MaxAbs units
+    of the model), the free-run band's coverage (mean of u, v, r) and the one-step skill.
+    """
+    from ship_ident.evaluation import evaluate
+    from ship_ident.reproduction_uncertainty import TRAIN_FRACTION, train_model
+
+    neural = method in ('per-ddpg', 'ddpg', 'per-ddpg-faithful', 'mlp', 'lstm')
+    m, _ = train_model(
+        train, method, TRAIN_FRACTION, budget_s=budget_s if neural else None, seed=seed
+    )
+    rows = []
+    for part, trajs, frac in (('val', train, TRAIN_FRACTION), ('test', test, 0.0)):
+        res = evaluate(m, trajs, frac)
+        u = res.get('uncertainty') or {}
+        one = u.get('one_step') or {}
+        cov = one.get('coverage_95') or {}
+        fr = (u.get('free_run') or {}).get('coverage_95') or {}
+        std_r = (one.get('mean_std') or {}).get('r')
+        rows.append(
+            [
+                set_name,
+                part,
+                method,
+                cov.get('u'),
+                cov.get('v'),
+                cov.get('r'),
+                std_r,
+                fr.get('mean'),
+                res['skill'],
+            ]
+        )
+    return rows
+
+
+def bag_sets(args):
+    """
+    Tabulate the coverage on simulated bags with a low-cost GPS/IMU's noise (``--bag-sets``).
+
+    The data sets of ``benchmarks/real_data.py``: ``ship-ident make-bag`` bags of the USV (five
+    +-20 deg zigzags to train on, four +-10 deg zigzags to test on, which run 12-17 % faster than
+    any training state), extracted smoothed (``usv-noisy``) or through the live filter
+    (``usv-causal``, what the identifier learns from on a boat).
+    """
+    import tempfile
+    from pathlib import Path
+
+    from ship_ident import reproduction as rp
+
+    sys.path.insert(0, os.path.join(REPO, 'benchmarks'))
+    import real_data
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for set_name in args.bag_sets:
+            train, test = real_data.load_set(set_name, Path(tmp))
+            for method in args.methods:
+                rows += bag_rows(set_name, method, train, test, args.budget_s, args.seed)
+                for r in rows[-2:]:
+                    print('  ' + ' '.join(str(x) for x in r), flush=True)
+    t = {
+        'title': f'95 % coverage on simulated bags with a low-cost GPS/IMU (seed {args.seed})',
+        'columns': BAG_COLUMNS,
+        'rows': rows,
+        'notes': [
+            'val: the last 28.6 % of the training bags; test: the +-10 deg zigzag bags. Std r: '
+            'mean predicted 1-sigma of r (MaxAbs units); FR cov: free-run band (mean of u, v, r).'
+        ],
+    }
+    os.makedirs(args.out, exist_ok=True)
+    _print_and_write(t, os.path.join(args.out, 'uncertainty_bag_sets.md'))
+    with open(os.path.join(args.out, 'uncertainty_bag_sets.json'), 'w') as f:
+        json.dump(rp._clean(t), f, indent=1)
+    print(f'wrote {args.out}/uncertainty_bag_sets.md, uncertainty_bag_sets.json')
 
 
 def _noisy_stream(args):
@@ -376,7 +465,16 @@ def main():
         '--only',
         nargs='+',
         default=['table', 'online', 'online-agent', 'ptime'],
-        choices=('table', 'online', 'online-agent', 'ptime', 'turning', 'seeds-summary'),
+        choices=(
+            'table', 'online', 'online-agent', 'ptime', 'turning', 'seeds-summary', 'bag-sets'
+        ),
+    )
+    ap.add_argument(
+        '--bag-sets',
+        nargs='+',
+        default=['usv-noisy', 'usv-causal'],
+        choices=('usv-noisy', 'usv-causal'),
+        help='bag-sets: which of real_data.py\'s simulated bag sets',
     )
     args = ap.parse_args()
     import torch
@@ -391,6 +489,7 @@ def main():
             'ptime': ptime,
             'turning': turning,
             'seeds-summary': seeds_summary,
+            'bag-sets': bag_sets,
         }[part](args)
     print(f'finished in {time.perf_counter() - t0:.0f} s')
 

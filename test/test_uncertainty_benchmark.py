@@ -4,6 +4,8 @@ import importlib.util
 import json
 import os
 
+import numpy as np
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
@@ -44,3 +46,26 @@ def test_summary_gives_median_range_and_runs_in_band(tmp_path, capsys):
     tc = [c.strip() for c in rows[('tc', 'rls')].split('|')[3:6]]
     assert tc[0] == '0.5 [0.5, 0.5] 0/1'
     assert 'over 3 runs' in capsys.readouterr().out
+
+
+def test_bag_rows_score_the_validation_part_and_the_test_runs():
+    # the bag-sets part's rows on short noisy USV zigzags (its own data sets are make-bag bags)
+    from ship_ident.maneuvers import simulate
+
+    def run(angle, seed):
+        return simulate(
+            ship='usv',
+            maneuver='zigzag',
+            angle_deg=angle,
+            rate_hz=10.0,
+            duration_s=80.0,
+            noise='nlv2',
+            seed=seed,
+        )
+
+    rows = _bench().bag_rows('synthetic', 'rls', [run(20.0, 1)], [run(10.0, 2)], None, 0)
+    assert [r[:3] for r in rows] == [['synthetic', 'val', 'rls'], ['synthetic', 'test', 'rls']]
+    for r in rows:
+        assert all(0.0 <= c <= 1.0 for c in r[3:6] + [r[7]])
+        assert r[6] > 0.0  # the mean predicted std of r
+        assert np.isfinite(r[8])  # the one-step skill

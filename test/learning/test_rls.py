@@ -137,7 +137,7 @@ def test_mariner_zigzag_stream_window_skill_within_60_s():
 
 
 def _narrow_speed_stream(n=3000, seed=0):
-    """A zigzag-like stream whose speed stays within 2 % (white noise on the increments)."""
+    """Return a zigzag-like stream whose speed stays within 2 % (white noise on the increments)."""
     rng = np.random.default_rng(seed)
     S = np.zeros((n + 1, 4))
     S[0, 0] = 1.0
