@@ -348,9 +348,10 @@ class RLS(Method):
         sc = self.scaler.scale
         n = S.shape[0]
         w = self.forgetting ** np.arange(n - 1, -1, -1, dtype=float)
+        Phi = poly3_features(S / sc)
         try:
             cov, lengths = parameter_covariance(
-                poly3_features(S / sc),
+                Phi,
                 (S_next[:, :N_OUT] - S[:, :N_OUT]) / sc[:N_OUT],
                 self.theta,
                 np.full(N_FEATURES, 1.0 / (self.p0 * float(w.sum()))),
@@ -359,7 +360,6 @@ class RLS(Method):
             )
         except BlockBootstrapError:
             return  # too few transitions: the independent-residual covariance
-        Phi = poly3_features(S / sc)
         cov = cov + prior_bias_covariance(
             (Phi * w[:, None]).T @ Phi, 1.0 / self.p0, np.diag(self.noise_covariance())
         )
