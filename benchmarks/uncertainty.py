@@ -74,18 +74,14 @@ def _table_one(args, seed, out):
     t = table_uncertainty(ctx, runs=args.methods)
     _print_and_write(t, os.path.join(out, 'uncertainty_table.md'))
     fig = reliability_figure(ctx, os.path.join(out, 'fig_reliability.png'))
-    with open(os.path.join(out, 'uncertainty_results.json'), 'w') as f:
-        json.dump(
-            rp._clean(
-                {
-                    'table': t,
-                    'results': ctx.results.get('uncertainty'),
-                    'reliability': ctx.reliability,
-                }
-            ),
-            f,
-            indent=1,
-        )
+    _write_json(
+        {
+            'table': t,
+            'results': ctx.results.get('uncertainty'),
+            'reliability': ctx.reliability,
+        },
+        os.path.join(out, 'uncertainty_results.json'),
+    )
     print(
         f'wrote {out}/uncertainty_table.md, uncertainty_results.json'
         + (f', {fig}' if fig else '')
@@ -105,6 +101,14 @@ def _print_and_write(t: dict, path: str) -> None:
     text = rp.format_table(t)
     print('\n' + text + '\n', flush=True)
     atomic_write_bytes(path, ('```\n' + text + '\n```\n').encode())
+
+
+def _write_json(obj, path: str) -> None:
+    """Write ``obj`` (non-finite numbers as null) to the JSON file ``path`` (atomically)."""
+    from ship_ident import reproduction as rp
+    from ship_ident.data import atomic_write_bytes
+
+    atomic_write_bytes(path, json.dumps(rp._clean(obj), indent=1).encode())
 
 
 def summarize(dirs, out):
@@ -210,8 +214,6 @@ def bag_sets(args):
     import tempfile
     from pathlib import Path
 
-    from ship_ident import reproduction as rp
-
     sys.path.insert(0, os.path.join(REPO, 'benchmarks'))
     import real_data
 
@@ -234,8 +236,7 @@ def bag_sets(args):
     }
     os.makedirs(args.out, exist_ok=True)
     _print_and_write(t, os.path.join(args.out, 'uncertainty_bag_sets.md'))
-    with open(os.path.join(args.out, 'uncertainty_bag_sets.json'), 'w') as f:
-        json.dump(rp._clean(t), f, indent=1)
+    _write_json(t, os.path.join(args.out, 'uncertainty_bag_sets.json'))
     print(f'wrote {args.out}/uncertainty_bag_sets.md, uncertainty_bag_sets.json')
 
 

@@ -69,3 +69,11 @@ def test_bag_rows_score_the_validation_part_and_the_test_runs():
         assert all(0.0 <= c <= 1.0 for c in r[3:6] + [r[7]])
         assert r[6] > 0.0  # the mean predicted std of r
         assert np.isfinite(r[8])  # the one-step skill
+
+
+def test_results_are_written_atomically_with_non_finite_numbers_as_null(tmp_path):
+    path = tmp_path / 'uncertainty_bag_sets.json'
+    path.write_text('{"old": true}')
+    _bench()._write_json({'rows': [[1.0, float('nan'), np.float64(0.5)]]}, str(path))
+    assert json.loads(path.read_text()) == {'rows': [[1.0, None, 0.5]]}
+    assert os.listdir(tmp_path) == ['uncertainty_bag_sets.json']  # no temporary file left
