@@ -1,4 +1,4 @@
-"""``benchmarks/uncertainty.py --seeds``: the summary of several table runs."""
+"""``benchmarks/uncertainty.py``: the seed summary, the bag-sets rows and the results' files."""
 
 import importlib.util
 import json
