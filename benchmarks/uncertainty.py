@@ -24,8 +24,8 @@ Benchmark: how far the predictive uncertainty can be trusted, and what it costs.
    many runs each coverage cell met its target. One 60 s training of an ensemble differs from the
    next by a few hundredths in coverage (docs/uncertainty.md): a single run is one draw.
 6. **Simulated bags with a low-cost GPS/IMU** (``bag-sets``): the coverage on the bag sets of
-   ``benchmarks/real_data.py`` (``make-bag``, smoothed and live-filter extraction), where the
-   test zigzags run faster than the training ones.
+   ``benchmarks/real_data.py`` (``make-bag``, smoothed and live-filter extraction); through the
+   live filter the test zigzags run faster than any training state.
 
     .venv/bin/python benchmarks/uncertainty.py --budget-s 60            # ~15 min on 2 shared cores
     .venv/bin/python benchmarks/uncertainty.py --only ptime online       # ~1 min
@@ -207,9 +207,11 @@ def bag_sets(args):
     Tabulate the coverage on simulated bags with a low-cost GPS/IMU's noise (``--bag-sets``).
 
     The data sets of ``benchmarks/real_data.py``: ``ship-ident make-bag`` bags of the USV (five
-    +-20 deg zigzags to train on, four +-10 deg zigzags to test on, which run 12-17 % faster than
-    any training state), extracted smoothed (``usv-noisy``) or through the live filter
-    (``usv-causal``, what the identifier learns from on a boat).
+    +-20 deg zigzags to train on, four +-10 deg zigzags to test on, which lose less speed),
+    extracted smoothed (``usv-noisy``) or through the live filter (``usv-causal``, what the
+    identifier learns from on a boat). The live estimate drops every bag's first 30 s
+    (``startup_s``) and with them the fast approach: there every test state is 12-17 % faster
+    than any training state; smoothed, the approach is kept and the test states lie in range.
     """
     import tempfile
     from pathlib import Path
