@@ -21,13 +21,13 @@ Benchmark: how far the predictive uncertainty can be trusted, and what it costs.
    model's MaxAbs units: whether a wider spread out of the data is the model's error or not.
 5. **Over several trainings** (``--only table --seeds S1 S2 ...``, or ``--only seeds-summary
    --runs DIR ...`` over table runs made apart): the median [min, max] of every cell, and in how
-   many runs each coverage cell met its target. One 60 s training of an ensemble differs from the
+   many runs each coverage cell met its target. One training of an ensemble differs from the
    next by a few hundredths in coverage (docs/uncertainty.md): a single run is one draw.
 6. **Simulated bags with a low-cost GPS/IMU** (``bag-sets``): the coverage on the bag sets of
    ``benchmarks/real_data.py`` (``make-bag``, smoothed and live-filter extraction); through the
    live filter the test zigzags run faster than any training state.
 
-    .venv/bin/python benchmarks/uncertainty.py --budget-s 60            # ~15 min on 2 shared cores
+    .venv/bin/python benchmarks/uncertainty.py                          # ~25 min on 2 shared cores
     .venv/bin/python benchmarks/uncertainty.py --only ptime online       # ~1 min
     .venv/bin/python benchmarks/uncertainty.py --only online-agent       # ~2 min
     .venv/bin/python benchmarks/uncertainty.py --only turning --methods rls per-ddpg  # ~8 min
@@ -442,7 +442,12 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--out', default=os.path.join(REPO, 'results', 'uncertainty'))
     ap.add_argument(
-        '--budget-s', type=float, default=60.0, help='per-ddpg training budget (split over K)'
+        '--budget-s',
+        type=float,
+        default=120.0,
+        help='neural methods: each member\'s training budget, wall s (default 120: the method\'s '
+        'own, as ship-ident train and reproduce; members stop at the 600-epoch cap first on a '
+        'quiet machine)',
     )
     ap.add_argument(
         '--methods',
