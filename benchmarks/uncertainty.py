@@ -438,16 +438,19 @@ def turning(args):
         print('  mean std, turning / val: ' + ' / '.join(f'{x:.2f}' for x in r))
 
 
-def main():
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command line; its training budget is ``per-ddpg``'s own default."""
+    from ship_ident.learning.base import method_class
+
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--out', default=os.path.join(REPO, 'results', 'uncertainty'))
     ap.add_argument(
         '--budget-s',
         type=float,
-        default=120.0,
-        help='neural methods: each member\'s training budget, wall s (default 120: the method\'s '
-        'own, as ship-ident train and reproduce; members stop at the 600-epoch cap first on a '
-        'quiet machine)',
+        default=method_class('per-ddpg').defaults.budget_s,
+        help='neural methods: each member\'s training budget, wall s (default: per-ddpg\'s own, '
+        '%(default)g, as ship-ident train and reproduce use; members stop at its 600-epoch cap '
+        'first on a quiet machine)',
     )
     ap.add_argument(
         '--methods',
@@ -484,7 +487,11 @@ def main():
         choices=('usv-noisy', 'usv-causal'),
         help='bag-sets: which of real_data.py\'s simulated bag sets',
     )
-    args = ap.parse_args()
+    return ap
+
+
+def main():
+    args = build_parser().parse_args()
     import torch
 
     torch.set_num_threads(1)

@@ -77,3 +77,13 @@ def test_results_are_written_atomically_with_non_finite_numbers_as_null(tmp_path
     _bench()._write_json({'rows': [[1.0, float('nan'), np.float64(0.5)]]}, str(path))
     assert json.loads(path.read_text()) == {'rows': [[1.0, None, 0.5]]}
     assert os.listdir(tmp_path) == ['uncertainty_bag_sets.json']  # no temporary file left
+
+
+def test_default_budget_is_the_one_users_train_with():
+    """The benchmark trains as ``ship-ident train`` and ``reproduce`` do, not at its own budget."""
+    from ship_ident import reproduction as rp
+    from ship_ident.learning.base import make_method
+
+    budget = _bench().build_parser().parse_args([]).budget_s
+    assert budget == make_method('per-ddpg').hp.budget_s
+    assert budget == rp.Context().budget_s
