@@ -27,7 +27,7 @@ Benchmark: how far the predictive uncertainty can be trusted, and what it costs.
    ``benchmarks/real_data.py`` (``make-bag``, smoothed and live-filter extraction); through the
    live filter the test zigzags run faster than any training state.
 
-    .venv/bin/python benchmarks/uncertainty.py                          # ~25 min on 2 shared cores
+    .venv/bin/python benchmarks/uncertainty.py      # the per-ddpg part of the table ~13 min
     .venv/bin/python benchmarks/uncertainty.py --only ptime online       # ~1 min
     .venv/bin/python benchmarks/uncertainty.py --only online-agent       # ~2 min
     .venv/bin/python benchmarks/uncertainty.py --only turning --methods rls per-ddpg  # ~8 min
@@ -174,10 +174,7 @@ def bag_rows(set_name, method, train, test, budget_s, seed):
     from ship_ident.evaluation import evaluate
     from ship_ident.reproduction_uncertainty import TRAIN_FRACTION, train_model
 
-    neural = method in ('per-ddpg', 'ddpg', 'per-ddpg-faithful', 'mlp', 'lstm')
-    m, _ = train_model(
-        train, method, TRAIN_FRACTION, budget_s=budget_s if neural else None, seed=seed
-    )
+    m, _ = train_model(train, method, TRAIN_FRACTION, budget_s=budget_s, seed=seed)
     rows = []
     for part, trajs, frac in (('val', train, TRAIN_FRACTION), ('test', test, 0.0)):
         res = evaluate(m, trajs, frac)

@@ -146,10 +146,15 @@ def train_model(
     """
     Train as ``ship-ident train`` does; return (method, {'calibration': record}).
 
-    Its defaults: ensemble, held-out recalibration.
+    Its defaults: ensemble, held-out recalibration. ``budget_s`` applies to the neural methods
+    only (the least squares and persistence have none).
     """
     from ship_ident.data import training_slices
     from ship_ident.learning.uncertainty import train_calibrated
+    from ship_ident.reproduction import NEURAL
+
+    if method not in NEURAL:
+        budget_s = None
 
     m, _, rec, _ = train_calibrated(
         training_slices(trajs, train_fraction),
@@ -174,17 +179,12 @@ def table_uncertainty(ctx, runs: Sequence[str] = RUNS, ensemble: Optional[int] =
             name, _, k = label.partition(':')
             split = k.endswith('split')
             k = int(k[:-5] if split else k) if k else ensemble
-            budget = (
-                ctx.budget_s
-                if name in ('per-ddpg', 'ddpg', 'per-ddpg-faithful', 'mlp', 'lstm')
-                else None
-            )
             t0 = time.perf_counter()
             m, meta = train_model(
                 train,
                 name,
                 TRAIN_FRACTION,
-                budget_s=budget,
+                budget_s=ctx.budget_s,
                 seed=ctx.seed,
                 ensemble=k,
                 split_budget=split,
